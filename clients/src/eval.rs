@@ -1,0 +1,128 @@
+//! `wmunit eval`: the batch evaluation job, and `wmunit eval merge` for sharded runs.
+
+use anyhow::{Context, bail};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use wmunit_metrics::eval::{self, EvalConfig, EvalReport, Metric};
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct EvalArgs {
+    #[command(subcommand)]
+    merge: Option<EvalSub>,
+    /// Folder of predicted videos (files or folders of frames).
+    #[arg(long)]
+    pred: Option<PathBuf>,
+    /// Folder of reference videos, paired with the predictions by relative path.
+    #[arg(long = "ref")]
+    reference: Option<PathBuf>,
+    /// Comma-separated metrics.
+    #[arg(long, default_value = "psnr,ssim,lpips,fvd,epe")]
+    metrics: String,
+    /// Frames to drop from the start of every video (e.g. 1 for the conditioning frame).
+    #[arg(long, default_value_t = 0)]
+    skip_first: usize,
+    /// Report file (JSON); printed to stdout when absent.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Per-video CSV.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Score only shard i of n (`i/n`, 0-based); the report carries FVD statistics for `merge`.
+    #[arg(long)]
+    shard: Option<String>,
+}
+
+#[derive(Subcommand)]
+enum EvalSub {
+    /// Combine shard reports into the report of one unsharded run.
+    Merge {
+        /// Shard reports written by `wmunit eval --shard i/n --out PART`.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
+}
+
+fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
+    let (i, n) = text
+        .split_once('/')
+        .with_context(|| format!("--shard `{text}`: expected i/n, e.g. 0/4"))?;
+    let i: usize = i.trim().parse().with_context(|| format!("--shard `{text}`: i is not a number"))?;
+    let n: usize = n.trim().parse().with_context(|| format!("--shard `{text}`: n is not a number"))?;
+    if n == 0 || i >= n {
+        bail!("--shard `{text}`: expected 0 <= i < n");
+    }
+    Ok((i, n))
+}
+
+fn emit(report: &EvalReport, out: Option<&PathBuf>, csv: Option<&PathBuf>) -> anyhow::Result<()> {
+    let json = serde_json::to_string_pretty(report)?;
+    // Write the CSV first: the JSON report appears only when everything succeeded.
+    if let Some(csv) = csv {
+        crate::write_atomic(csv, eval::to_csv(report).as_bytes())?;
+    }
+    match out {
+        Some(path) => crate::write_atomic(path, json.as_bytes())?,
+        None => println!("{json}"),
+    }
+    print_summary(report);
+    Ok(())
+}
+
+fn print_summary(report: &EvalReport) {
+    eprintln!("{} videos", report.videos);
+    for (name, a) in &report.aggregates {
+        let extra = if a.infinite > 0 { format!(" ({} identical, +inf)", a.infinite) } else { String::new() };
+        eprintln!("  {name:<18} {:>10.5} ± {:.5} (95% CI, n={}){extra}", a.mean, a.ci95, a.count);
+    }
+    if let Some(f) = &report.fvd {
+        eprintln!("  {:<18} {:>10.3} (biased cov)   {:.3} (unbiased cov)", "fvd", f.biased, f.unbiased);
+        if let Some(w) = &f.warning {
+            eprintln!("  warning: {w}");
+        }
+    }
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    if let Some(EvalSub::Merge { parts, out, csv }) = args.merge {
+        let reports = parts
+            .iter()
+            .map(|p| {
+                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+                serde_json::from_str::<EvalReport>(&text)
+                    .with_context(|| format!("{}: not a shard report of `wmunit eval`", p.display()))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let merged = eval::merge(&reports)?;
+        return emit(&merged, out.as_ref(), csv.as_ref());
+    }
+    let (Some(pred), Some(reference)) = (args.pred, args.reference) else {
+        bail!("wmunit eval needs --pred DIR and --ref DIR (or the `merge` subcommand)");
+    };
+    let config = EvalConfig {
+        metrics: Metric::parse_list(&args.metrics)?,
+        skip_first: args.skip_first,
+        shard: args.shard.as_deref().map(parse_shard).transpose()?,
+    };
+    let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} videos, {elapsed} elapsed, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let progress = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    };
+    let report = eval::run(&pred, &reference, &config, &progress)?;
+    bar.finish_and_clear();
+    emit(&report, args.out.as_ref(), args.csv.as_ref())
+}

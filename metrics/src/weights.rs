@@ -1,0 +1,76 @@
+//! Reading the shipped safetensors files into burn tensors, with errors that name the file, the
+//! key and both shapes.
+
+use crate::error::{MetricError, Result};
+use burn::tensor::{Device, Tensor, TensorData};
+use std::path::{Path, PathBuf};
+
+/// Where shipped weights are found: `$WMUNIT_WEIGHTS_DIR` if set, else the repository's
+/// `weights/` folder this crate was built from.
+pub fn weights_dir() -> PathBuf {
+    match std::env::var_os("WMUNIT_WEIGHTS_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("weights"),
+    }
+}
+
+/// A loaded safetensors file whose tensors are taken out by name.
+pub struct WeightFile {
+    path: String,
+    bytes: Vec<u8>,
+}
+
+impl WeightFile {
+    pub fn open(path: &Path) -> Result<WeightFile> {
+        let bytes = std::fs::read(path).map_err(|e| MetricError::Weights {
+            path: path.display().to_string(),
+            message: format!("cannot read ({e}); ship it in weights/ or set WMUNIT_WEIGHTS_DIR"),
+        })?;
+        let file = WeightFile {
+            path: path.display().to_string(),
+            bytes,
+        };
+        file.tensors()?; // validate the header once
+        Ok(file)
+    }
+
+    fn error(&self, message: impl Into<String>) -> MetricError {
+        MetricError::Weights {
+            path: self.path.clone(),
+            message: message.into(),
+        }
+    }
+
+    fn tensors(&self) -> Result<safetensors::SafeTensors<'_>> {
+        safetensors::SafeTensors::deserialize(&self.bytes)
+            .map_err(|e| self.error(format!("not a safetensors file: {e}")))
+    }
+
+    /// The f32 values of `key`, checked against the expected shape.
+    pub fn values(&self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let tensors = self.tensors()?;
+        let view = tensors
+            .tensor(key)
+            .map_err(|_| self.error(format!("missing tensor `{key}`")))?;
+        if view.shape() != shape {
+            return Err(self.error(format!(
+                "tensor `{key}` has shape {:?}, expected {shape:?}",
+                view.shape()
+            )));
+        }
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(self.error(format!("tensor `{key}` is {:?}, expected F32", view.dtype())));
+        }
+        Ok(view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
+    }
+
+    /// The tensor `key` on `device`, checked against the expected shape.
+    pub fn tensor<const D: usize>(&self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+        let values = self.values(key, &shape)?;
+        Ok(Tensor::from_data(TensorData::new(values, shape), device))
+    }
+}

@@ -1,0 +1,1 @@
+//! Placeholder: this crate is not implemented yet (see the project's open issues).

@@ -1,0 +1,120 @@
+//! Video and frame I/O shared by every WM-UniT crate.
+//!
+//! A [`Video`] is a sequence of RGB8 frames of one size plus a frame rate. It can be read from and
+//! written to:
+//! - MP4 with H.264 video, decoded and encoded in-process by OpenH264 (built from source, so no
+//!   system package is needed);
+//! - animated GIF;
+//! - a folder of PNG (or JPEG) frames, ordered by the numbers in their names;
+//! - a single PNG/JPEG image (a one-frame video).
+//!
+//! Other containers and codecs (AV1 or HEVC MP4, MKV, WebM, AVI) are decoded through an `ffmpeg`
+//! executable when one is on `PATH`; without it the error names the codec and says so.
+
+mod error;
+mod ffmpeg;
+mod folder;
+mod gif_io;
+mod mp4_io;
+mod video;
+
+pub use error::VideoError;
+pub use mp4_io::read_mp4_yuv420;
+pub use video::{Frame, Video};
+
+use std::path::Path;
+
+/// What kind of video a path holds, judged from the file system and the extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VideoFormat {
+    Mp4,
+    Gif,
+    FrameFolder,
+    Image,
+    /// Containers only an external `ffmpeg` can read.
+    Other,
+}
+
+impl VideoFormat {
+    /// The format of `path`: a directory is a folder of frames, otherwise the extension decides.
+    pub fn of(path: &Path) -> Option<VideoFormat> {
+        if path.is_dir() {
+            return Some(VideoFormat::FrameFolder);
+        }
+        let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+        match ext.as_str() {
+            "mp4" | "m4v" | "mov" => Some(VideoFormat::Mp4),
+            "gif" => Some(VideoFormat::Gif),
+            "png" | "jpg" | "jpeg" => Some(VideoFormat::Image),
+            "mkv" | "webm" | "avi" => Some(VideoFormat::Other),
+            _ => None,
+        }
+    }
+}
+
+/// True when `path` names something [`read_video`] can open (used to discover videos in folders).
+pub fn is_video_path(path: &Path) -> bool {
+    match VideoFormat::of(path) {
+        Some(VideoFormat::FrameFolder) => folder::frame_files(path).is_ok_and(|f| !f.is_empty()),
+        Some(_) => true,
+        None => false,
+    }
+}
+
+/// Reads a whole video. Empty videos are rejected: every caller needs at least one frame.
+pub fn read_video(path: &Path) -> Result<Video, VideoError> {
+    let video = match VideoFormat::of(path) {
+        Some(VideoFormat::Mp4) => mp4_io::read(path)?,
+        Some(VideoFormat::Gif) => gif_io::read(path)?,
+        Some(VideoFormat::FrameFolder) => folder::read(path)?,
+        Some(VideoFormat::Image) => Video::new(vec![folder::read_frame(path)?], Video::DEFAULT_FPS)
+            .map_err(|e| VideoError::invalid(path, e))?,
+        Some(VideoFormat::Other) => ffmpeg::read(path, "this container")?,
+        None => {
+            return Err(VideoError::invalid(
+                path,
+                "unknown video type: expected .mp4, .gif, .png/.jpg, a folder of frames, or (with ffmpeg) .mkv/.webm/.avi",
+            ));
+        }
+    };
+    if video.is_empty() {
+        return Err(VideoError::invalid(path, "the video has no frames"));
+    }
+    Ok(video)
+}
+
+/// Writes a video; the extension picks the format (`.mp4`, `.gif`, or no extension for a folder
+/// of PNG frames). The file is written to a temporary name and renamed, so a failed write never
+/// leaves a half-written video under the final name.
+pub fn write_video(path: &Path, video: &Video) -> Result<(), VideoError> {
+    if video.is_empty() {
+        return Err(VideoError::invalid(path, "refusing to write a video with no frames"));
+    }
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("mp4") => atomic_write(path, |tmp| mp4_io::write(tmp, video)),
+        Some("gif") => atomic_write(path, |tmp| gif_io::write(tmp, video)),
+        None => folder::write(path, video),
+        Some(other) => Err(VideoError::invalid(
+            path,
+            format!("cannot write .{other}: expected .mp4, .gif, or a folder name without extension"),
+        )),
+    }
+}
+
+fn atomic_write(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), VideoError>,
+) -> Result<(), VideoError> {
+    let mut tmp_name = path.as_os_str().to_owned();
+    tmp_name.push(".partial");
+    let tmp = Path::new(&tmp_name);
+    if let Err(e) = write(tmp) {
+        let _ = std::fs::remove_file(tmp);
+        return Err(e);
+    }
+    std::fs::rename(tmp, path).map_err(|e| VideoError::io(path, e))
+}
