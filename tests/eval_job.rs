@@ -1,6 +1,8 @@
 //! End-to-end tests of the batch evaluation job through the real `wmunit` CLI (run in-process),
 //! on real files in every supported video format.
 
+#![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
+
 use std::path::Path;
 use std::process::ExitCode;
 use wmunit_video::{Frame, Video, write_video};
@@ -18,7 +20,8 @@ fn video(frames: usize, size: u32, offset: f32) -> Video {
             Frame::from_fn(size, size, |x, y| {
                 let fx = x as f32 + t as f32 * 0.7 + offset;
                 let fy = y as f32 + t as f32 * 0.3;
-                let v = |k: f32| (128.0 + 90.0 * ((fx * 0.35 + k).sin() * (fy * 0.27 - k).cos())) as u8;
+                let v =
+                    |k: f32| (128.0 + 90.0 * ((fx * 0.35 + k).sin() * (fy * 0.27 - k).cos())) as u8;
                 image::Rgb([v(0.0), v(1.0), v(2.0)])
             })
         })
@@ -36,7 +39,11 @@ fn make_trees(root: &Path, n: usize, frames: usize) -> (std::path::PathBuf, std:
         std::fs::create_dir_all(reference.join(sub)).unwrap();
         let p = video(frames, 32, 0.4 * i as f32 + 0.5);
         let r = video(frames, 32, 0.4 * i as f32);
-        let pred_path = if i % 3 == 0 { pred.join(format!("{sub}/ep{i}.mp4")) } else { pred.join(format!("{sub}/ep{i}")) };
+        let pred_path = if i % 3 == 0 {
+            pred.join(format!("{sub}/ep{i}.mp4"))
+        } else {
+            pred.join(format!("{sub}/ep{i}"))
+        };
         write_video(&pred_path, &p).unwrap();
         write_video(&reference.join(format!("{sub}/ep{i}")), &r).unwrap();
     }
@@ -55,44 +62,106 @@ fn full_report_and_shards_merge_to_the_same_report() {
     let out = dir.path().join("report.json");
     let csv = dir.path().join("rows.csv");
     assert_eq!(
-        run(&["eval", "--pred", p, "--ref", r, "--out", out.to_str().unwrap(), "--csv", csv.to_str().unwrap()]),
+        run(&[
+            "eval",
+            "--pred",
+            p,
+            "--ref",
+            r,
+            "--out",
+            out.to_str().unwrap(),
+            "--csv",
+            csv.to_str().unwrap()
+        ]),
         ExitCode::SUCCESS
     );
     let report = read_json(&out);
     assert_eq!(report["videos"], 3);
-    let names: Vec<&str> = report["per_video"].as_array().unwrap().iter().map(|r| r["video"].as_str().unwrap()).collect();
+    let names: Vec<&str> = report["per_video"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["video"].as_str().unwrap())
+        .collect();
     assert_eq!(names, vec!["a/ep0.mp4", "a/ep2", "b/c/ep1"]);
-    for key in ["psnr", "ssim_gaussian", "ssim_gray_uniform", "lpips_alex", "epe_tvl1"] {
+    for key in [
+        "psnr",
+        "ssim_gaussian",
+        "ssim_gray_uniform",
+        "lpips_alex",
+        "epe_tvl1",
+    ] {
         let a = &report["aggregates"][key];
         assert_eq!(a["count"], 3, "{key}");
         assert!(a["mean"].as_f64().unwrap().is_finite(), "{key}");
         assert!(a["ci95"].as_f64().unwrap() >= 0.0, "{key}");
-        assert!(report["variants"][key].is_string(), "{key} names its variant");
+        assert!(
+            report["variants"][key].is_string(),
+            "{key} names its variant"
+        );
     }
     let fvd = &report["fvd"];
-    assert!(fvd["biased"].as_f64().unwrap() > 0.0 && fvd["unbiased"].as_f64().unwrap() > fvd["biased"].as_f64().unwrap());
+    assert!(
+        fvd["biased"].as_f64().unwrap() > 0.0
+            && fvd["unbiased"].as_f64().unwrap() > fvd["biased"].as_f64().unwrap()
+    );
     assert!(fvd["warning"].as_str().unwrap().contains("rank-deficient"));
     let csv_text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(csv_text.lines().count(), 4);
-    assert!(csv_text.lines().nth(1).unwrap().starts_with("a/ep0.mp4,16,"));
+    assert!(
+        csv_text
+            .lines()
+            .nth(1)
+            .unwrap()
+            .starts_with("a/ep0.mp4,16,")
+    );
 
     let mut parts = Vec::new();
     for i in 0..2 {
         let part = dir.path().join(format!("part{i}.json"));
         let shard = format!("{i}/2");
-        assert_eq!(run(&["eval", "--pred", p, "--ref", r, "--shard", &shard, "--out", part.to_str().unwrap()]), ExitCode::SUCCESS);
+        assert_eq!(
+            run(&[
+                "eval",
+                "--pred",
+                p,
+                "--ref",
+                r,
+                "--shard",
+                &shard,
+                "--out",
+                part.to_str().unwrap()
+            ]),
+            ExitCode::SUCCESS
+        );
         parts.push(part);
     }
     let merged = dir.path().join("merged.json");
     // Parts in reverse order: merging must not depend on it.
     assert_eq!(
-        run(&["eval", "merge", parts[1].to_str().unwrap(), parts[0].to_str().unwrap(), "--out", merged.to_str().unwrap()]),
+        run(&[
+            "eval",
+            "merge",
+            parts[1].to_str().unwrap(),
+            parts[0].to_str().unwrap(),
+            "--out",
+            merged.to_str().unwrap()
+        ]),
         ExitCode::SUCCESS
     );
     assert_eq!(read_json(&merged), report);
     // A missing shard is an error, and writes nothing.
     let bad = dir.path().join("bad.json");
-    assert_ne!(run(&["eval", "merge", parts[0].to_str().unwrap(), "--out", bad.to_str().unwrap()]), ExitCode::SUCCESS);
+    assert_ne!(
+        run(&[
+            "eval",
+            "merge",
+            parts[0].to_str().unwrap(),
+            "--out",
+            bad.to_str().unwrap()
+        ]),
+        ExitCode::SUCCESS
+    );
     assert!(!bad.exists());
 }
 
@@ -104,13 +173,42 @@ fn bad_inputs_fail_without_writing_a_report() {
     let out = dir.path().join("report.json");
     let o = out.to_str().unwrap();
     // FVD needs 16-frame clips.
-    assert_ne!(run(&["eval", "--pred", p, "--ref", r, "--metrics", "fvd", "--out", o]), ExitCode::SUCCESS);
+    assert_ne!(
+        run(&[
+            "eval",
+            "--pred",
+            p,
+            "--ref",
+            r,
+            "--metrics",
+            "fvd",
+            "--out",
+            o
+        ]),
+        ExitCode::SUCCESS
+    );
     assert!(!out.exists());
     // Unmatched names.
     write_video(&pred.join("a/extra"), &video(4, 32, 0.0)).unwrap();
-    let err = wmunit_metrics::eval::pair_videos(&pred, &reference).err().unwrap().to_string();
+    let err = wmunit_metrics::eval::pair_videos(&pred, &reference)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("only in") && err.contains("a/extra"), "{err}");
-    assert_ne!(run(&["eval", "--pred", p, "--ref", r, "--metrics", "psnr", "--out", o]), ExitCode::SUCCESS);
+    assert_ne!(
+        run(&[
+            "eval",
+            "--pred",
+            p,
+            "--ref",
+            r,
+            "--metrics",
+            "psnr",
+            "--out",
+            o
+        ]),
+        ExitCode::SUCCESS
+    );
     assert!(!out.exists());
     std::fs::remove_dir_all(pred.join("a/extra")).unwrap();
     // Mismatched resolution within a pair.
@@ -120,19 +218,55 @@ fn bad_inputs_fail_without_writing_a_report() {
         metrics: vec![wmunit_metrics::eval::Metric::Psnr],
         ..Default::default()
     };
-    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {}).err().unwrap().to_string();
-    assert!(err.contains("resolutions differ") && err.contains("ep0"), "{err}");
+    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("resolutions differ") && err.contains("ep0"),
+        "{err}"
+    );
     // Frame-count mismatch, and --skip-first that leaves nothing.
     std::fs::remove_dir_all(reference.join("a/ep0")).unwrap();
     write_video(&reference.join("a/ep0"), &video(3, 32, 0.0)).unwrap();
-    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {}).err().unwrap().to_string();
+    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("frame counts differ"), "{err}");
-    let cfg = wmunit_metrics::eval::EvalConfig { skip_first: 4, ..cfg };
-    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {}).err().unwrap().to_string();
+    let cfg = wmunit_metrics::eval::EvalConfig {
+        skip_first: 4,
+        ..cfg
+    };
+    let err = wmunit_metrics::eval::run(&pred, &reference, &cfg, &|_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("--skip-first 4 leaves no frames"), "{err}");
+    // FVD needs at least two videos per set.
+    let single = dir.path().join("single");
+    for side in ["pred", "ref"] {
+        write_video(&single.join(side).join("only"), &video(16, 32, 0.0)).unwrap();
+    }
+    let (sp, sr) = (single.join("pred"), single.join("ref"));
+    let cfg_fvd = wmunit_metrics::eval::EvalConfig {
+        metrics: vec![wmunit_metrics::eval::Metric::Fvd],
+        ..Default::default()
+    };
+    let err = wmunit_metrics::eval::run(&sp, &sr, &cfg_fvd, &|_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("at least 2 videos per set"), "{err}");
     // Unknown metric and bad shard syntax.
-    assert_ne!(run(&["eval", "--pred", p, "--ref", r, "--metrics", "psnr,fid"]), ExitCode::SUCCESS);
-    assert_ne!(run(&["eval", "--pred", p, "--ref", r, "--shard", "2/2"]), ExitCode::SUCCESS);
+    assert_ne!(
+        run(&["eval", "--pred", p, "--ref", r, "--metrics", "psnr,fid"]),
+        ExitCode::SUCCESS
+    );
+    assert_ne!(
+        run(&["eval", "--pred", p, "--ref", r, "--shard", "2/2"]),
+        ExitCode::SUCCESS
+    );
 }
 
 #[test]
@@ -145,7 +279,17 @@ fn identical_videos_report_infinite_psnr() {
     let out = dir.path().join("r.json");
     let (p, r) = (dir.path().join("pred"), dir.path().join("ref"));
     assert_eq!(
-        run(&["eval", "--pred", p.to_str().unwrap(), "--ref", r.to_str().unwrap(), "--metrics", "psnr,ssim", "--out", out.to_str().unwrap()]),
+        run(&[
+            "eval",
+            "--pred",
+            p.to_str().unwrap(),
+            "--ref",
+            r.to_str().unwrap(),
+            "--metrics",
+            "psnr,ssim",
+            "--out",
+            out.to_str().unwrap()
+        ]),
         ExitCode::SUCCESS
     );
     let report = read_json(&out);
@@ -153,5 +297,12 @@ fn identical_videos_report_infinite_psnr() {
     assert_eq!(report["per_video"][0]["psnr_identical_frames"], 3);
     assert_eq!(report["aggregates"]["psnr"]["infinite"], 1);
     assert_eq!(report["aggregates"]["psnr"]["mean"], "inf");
-    assert!((report["aggregates"]["ssim_gaussian"]["mean"].as_f64().unwrap() - 1.0).abs() < 1e-12);
+    assert!(
+        (report["aggregates"]["ssim_gaussian"]["mean"]
+            .as_f64()
+            .unwrap()
+            - 1.0)
+            .abs()
+            < 1e-12
+    );
 }

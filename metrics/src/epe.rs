@@ -34,8 +34,15 @@ pub fn epe_video(pred: &Video, reference: &Video) -> Result<f64> {
         return Err(invalid("flow EPE needs videos of at least 2 frames"));
     }
     let params = Tvl1Params::default();
-    let (fp, fr) = rayon::join(|| video_flows(pred, &params), || video_flows(reference, &params));
+    let (fp, fr) = rayon::join(
+        || video_flows(pred, &params),
+        || video_flows(reference, &params),
+    );
     let (fp, fr) = (fp?, fr?);
-    let total: f64 = fp.iter().zip(&fr).map(|(a, b)| a.mean_endpoint_error(b)).sum();
+    let total: f64 = fp
+        .iter()
+        .zip(&fr)
+        .map(|(a, b)| a.mean_endpoint_error(b))
+        .sum();
     Ok(total / fp.len() as f64)
 }

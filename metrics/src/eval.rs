@@ -31,7 +31,13 @@ pub enum Metric {
 }
 
 impl Metric {
-    pub const ALL: [Metric; 5] = [Metric::Psnr, Metric::Ssim, Metric::Lpips, Metric::Fvd, Metric::Epe];
+    pub const ALL: [Metric; 5] = [
+        Metric::Psnr,
+        Metric::Ssim,
+        Metric::Lpips,
+        Metric::Fvd,
+        Metric::Epe,
+    ];
 
     pub fn parse_list(text: &str) -> Result<Vec<Metric>> {
         let mut out = Vec::new();
@@ -124,7 +130,9 @@ mod float_or_string {
                 "inf" => Ok(f64::INFINITY),
                 "-inf" => Ok(f64::NEG_INFINITY),
                 "nan" => Ok(f64::NAN),
-                other => Err(serde::de::Error::custom(format!("expected a number, \"inf\" or \"nan\", got \"{other}\""))),
+                other => Err(serde::de::Error::custom(format!(
+                    "expected a number, \"inf\" or \"nan\", got \"{other}\""
+                ))),
             },
         }
     }
@@ -153,17 +161,37 @@ pub struct VideoRow {
     /// Relative path of the video (the prediction's, with extension).
     pub video: String,
     pub frames: usize,
-    #[serde(default, skip_serializing_if = "Option::is_none", with = "float_or_string::opt")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "float_or_string::opt"
+    )]
     pub psnr: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub psnr_identical_frames: Option<usize>,
-    #[serde(default, skip_serializing_if = "Option::is_none", with = "float_or_string::opt")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "float_or_string::opt"
+    )]
     pub ssim_gaussian: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none", with = "float_or_string::opt")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "float_or_string::opt"
+    )]
     pub ssim_gray_uniform: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none", with = "float_or_string::opt")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "float_or_string::opt"
+    )]
     pub lpips_alex: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none", with = "float_or_string::opt")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "float_or_string::opt"
+    )]
     pub epe_tvl1: Option<f64>,
 }
 
@@ -265,7 +293,10 @@ fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, PathBuf>) -> Result<
         .collect();
     entries.sort();
     for path in entries {
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
         if name.starts_with('.') || name.ends_with(".partial") {
             continue;
         }
@@ -284,7 +315,11 @@ fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, PathBuf>) -> Result<
 
 fn insert(root: &Path, path: &Path, out: &mut BTreeMap<String, PathBuf>) -> Result<()> {
     let rel = path.strip_prefix(root).unwrap_or(path);
-    let key = if path.is_dir() { rel.to_path_buf() } else { rel.with_extension("") };
+    let key = if path.is_dir() {
+        rel.to_path_buf()
+    } else {
+        rel.with_extension("")
+    };
     let key = key.to_string_lossy().replace('\\', "/");
     if let Some(prev) = out.insert(key.clone(), path.to_path_buf()) {
         return Err(invalid(format!(
@@ -301,11 +336,22 @@ fn insert(root: &Path, path: &Path, out: &mut BTreeMap<String, PathBuf>) -> Resu
 pub fn pair_videos(pred_root: &Path, ref_root: &Path) -> Result<Vec<(String, PathBuf, PathBuf)>> {
     let pred = discover(pred_root)?;
     let reference = discover(ref_root)?;
-    let only_pred: Vec<&String> = pred.keys().filter(|k| !reference.contains_key(*k)).collect();
-    let only_ref: Vec<&String> = reference.keys().filter(|k| !pred.contains_key(*k)).collect();
+    let only_pred: Vec<&String> = pred
+        .keys()
+        .filter(|k| !reference.contains_key(*k))
+        .collect();
+    let only_ref: Vec<&String> = reference
+        .keys()
+        .filter(|k| !pred.contains_key(*k))
+        .collect();
     if !only_pred.is_empty() || !only_ref.is_empty() {
         let list = |v: &[&String]| {
-            let mut s = v.iter().take(20).map(|k| k.as_str()).collect::<Vec<_>>().join(", ");
+            let mut s = v
+                .iter()
+                .take(20)
+                .map(|k| k.as_str())
+                .collect::<Vec<_>>()
+                .join(", ");
             if v.len() > 20 {
                 s.push_str(&format!(", ... ({} in all)", v.len()));
             }
@@ -313,15 +359,26 @@ pub fn pair_videos(pred_root: &Path, ref_root: &Path) -> Result<Vec<(String, Pat
         };
         let mut msg = String::from("prediction and reference videos do not match:");
         if !only_pred.is_empty() {
-            msg.push_str(&format!(" only in {}: [{}];", pred_root.display(), list(&only_pred)));
+            msg.push_str(&format!(
+                " only in {}: [{}];",
+                pred_root.display(),
+                list(&only_pred)
+            ));
         }
         if !only_ref.is_empty() {
-            msg.push_str(&format!(" only in {}: [{}]", ref_root.display(), list(&only_ref)));
+            msg.push_str(&format!(
+                " only in {}: [{}]",
+                ref_root.display(),
+                list(&only_ref)
+            ));
         }
         return Err(invalid(msg));
     }
     if pred.is_empty() {
-        return Err(invalid(format!("no videos found under {}", pred_root.display())));
+        return Err(invalid(format!(
+            "no videos found under {}",
+            pred_root.display()
+        )));
     }
     Ok(pred
         .into_iter()
@@ -342,14 +399,24 @@ impl Models {
     pub fn load(metrics: &[Metric]) -> Result<Models> {
         let device = crate::default_device();
         Ok(Models {
-            lpips: metrics.contains(&Metric::Lpips).then(|| Lpips::new(&device)).transpose()?,
-            i3d: metrics.contains(&Metric::Fvd).then(|| I3d::new(&device)).transpose()?,
+            lpips: metrics
+                .contains(&Metric::Lpips)
+                .then(|| Lpips::new(&device))
+                .transpose()?,
+            i3d: metrics
+                .contains(&Metric::Fvd)
+                .then(|| I3d::new(&device))
+                .transpose()?,
         })
     }
 }
 
 fn with_files(pred: &Path, reference: &Path, e: MetricError) -> MetricError {
-    invalid(format!("{} vs {}: {e}", pred.display(), reference.display()))
+    invalid(format!(
+        "{} vs {}: {e}",
+        pred.display(),
+        reference.display()
+    ))
 }
 
 fn check_finite_input(video: &Video, path: &Path) -> Result<()> {
@@ -360,6 +427,9 @@ fn check_finite_input(video: &Video, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// I3D features of the predicted and the reference video.
+type FeaturePair = ([f32; 400], [f32; 400]);
+
 /// Scores one pair: its row and, for FVD, both feature vectors.
 fn score_pair(
     models: &Models,
@@ -367,7 +437,7 @@ fn score_pair(
     pred_path: &Path,
     ref_path: &Path,
     name: String,
-) -> Result<(VideoRow, Option<([f32; 400], [f32; 400])>)> {
+) -> Result<(VideoRow, Option<FeaturePair>)> {
     let wrap = |e| with_files(pred_path, ref_path, e);
     let pred = read_video(pred_path).map_err(|e| invalid(e.to_string()))?;
     let reference = read_video(ref_path).map_err(|e| invalid(e.to_string()))?;
@@ -403,9 +473,14 @@ fn score_pair(
                 row.psnr_identical_frames = Some(p.identical_frames);
             }
             Metric::Ssim => {
-                row.ssim_gaussian = Some(ssim::ssim_video(&pred, &reference, ssim::SsimVariant::Gaussian).map_err(wrap)?);
-                row.ssim_gray_uniform =
-                    Some(ssim::ssim_video(&pred, &reference, ssim::SsimVariant::GrayUniform).map_err(wrap)?);
+                row.ssim_gaussian = Some(
+                    ssim::ssim_video(&pred, &reference, ssim::SsimVariant::Gaussian)
+                        .map_err(wrap)?,
+                );
+                row.ssim_gray_uniform = Some(
+                    ssim::ssim_video(&pred, &reference, ssim::SsimVariant::GrayUniform)
+                        .map_err(wrap)?,
+                );
             }
             Metric::Lpips => {
                 if let Some(lpips) = &models.lpips {
@@ -450,15 +525,25 @@ pub fn run(
     let results = selected
         .par_iter()
         .map(|(key, p, r)| {
-            let rel = p.strip_prefix(pred_root).unwrap_or(p).to_string_lossy().replace('\\', "/");
+            let rel = p
+                .strip_prefix(pred_root)
+                .unwrap_or(p)
+                .to_string_lossy()
+                .replace('\\', "/");
             let _ = key;
             let out = score_pair(&models, config, p, r, rel);
-            progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, total);
+            progress(
+                done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                total,
+            );
             out
         })
         .collect::<Result<Vec<_>>>()?;
     let mut rows = Vec::with_capacity(results.len());
-    let mut fvd = config.metrics.contains(&Metric::Fvd).then(FvdAccumulator::default);
+    let mut fvd = config
+        .metrics
+        .contains(&Metric::Fvd)
+        .then(FvdAccumulator::default);
     for (row, features) in results {
         rows.push(row);
         if let (Some(acc), Some((fp, fr))) = (fvd.as_mut(), features) {
@@ -470,7 +555,13 @@ pub fn run(
         pred: a.pred,
         reference: a.reference,
     });
-    let mut report = build_report(config.metrics.clone(), config.skip_first, rows, stats.as_ref(), config.shard.is_none())?;
+    let mut report = build_report(
+        config.metrics.clone(),
+        config.skip_first,
+        rows,
+        stats.as_ref(),
+        config.shard.is_none(),
+    )?;
     if let Some((index, count)) = config.shard {
         report.shard = Some(ShardInfo { index, count });
         report.fvd_stats = stats;
@@ -517,7 +608,10 @@ fn build_report(
         skip_first,
         videos: rows.len(),
         variants: variant_notes(),
-        aggregates: summaries.into_iter().map(|(k, s)| (k, s.aggregate().into())).collect(),
+        aggregates: summaries
+            .into_iter()
+            .map(|(k, s)| (k, s.aggregate().into()))
+            .collect(),
         fvd,
         per_video: rows,
         shard: None,
@@ -528,7 +622,9 @@ fn build_report(
 /// Combines shard reports into the report of one unsharded run. All shards of one split must be
 /// present exactly once.
 pub fn merge(parts: &[EvalReport]) -> Result<EvalReport> {
-    let first = parts.first().ok_or_else(|| invalid("no shard reports to merge"))?;
+    let first = parts
+        .first()
+        .ok_or_else(|| invalid("no shard reports to merge"))?;
     let count = first
         .shard
         .as_ref()
@@ -542,13 +638,19 @@ pub fn merge(parts: &[EvalReport]) -> Result<EvalReport> {
             .shard
             .as_ref()
             .ok_or_else(|| invalid(format!("part {k} is not a shard report")))?;
-        if shard.count != count || part.metrics != first.metrics || part.skip_first != first.skip_first {
+        if shard.count != count
+            || part.metrics != first.metrics
+            || part.skip_first != first.skip_first
+        {
             return Err(invalid(format!(
                 "part {k} comes from a different run (shard count, metrics or --skip-first differ)"
             )));
         }
         if shard.index >= count || std::mem::replace(&mut seen[shard.index], true) {
-            return Err(invalid(format!("shard {}/{count} appears twice or is out of range", shard.index)));
+            return Err(invalid(format!(
+                "shard {}/{count} appears twice or is out of range",
+                shard.index
+            )));
         }
         rows.extend(part.per_video.iter().cloned());
         match (&mut stats, &part.fvd_stats) {
@@ -566,12 +668,20 @@ pub fn merge(parts: &[EvalReport]) -> Result<EvalReport> {
     if let Some(missing) = seen.iter().position(|s| !s) {
         return Err(invalid(format!("shard {missing}/{count} is missing")));
     }
-    build_report(first.metrics.clone(), first.skip_first, rows, stats.as_ref(), true)
+    build_report(
+        first.metrics.clone(),
+        first.skip_first,
+        rows,
+        stats.as_ref(),
+        true,
+    )
 }
 
 /// Per-video rows as CSV.
 pub fn to_csv(report: &EvalReport) -> String {
-    let mut out = String::from("video,frames,psnr,psnr_identical_frames,ssim_gaussian,ssim_gray_uniform,lpips_alex,epe_tvl1\n");
+    let mut out = String::from(
+        "video,frames,psnr,psnr_identical_frames,ssim_gaussian,ssim_gray_uniform,lpips_alex,epe_tvl1\n",
+    );
     let f = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
     for r in &report.per_video {
         let name = if r.video.contains([',', '"', '\n']) {
@@ -583,7 +693,9 @@ pub fn to_csv(report: &EvalReport) -> String {
             "{name},{},{},{},{},{},{},{}\n",
             r.frames,
             f(r.psnr),
-            r.psnr_identical_frames.map(|v| v.to_string()).unwrap_or_default(),
+            r.psnr_identical_frames
+                .map(|v| v.to_string())
+                .unwrap_or_default(),
             f(r.ssim_gaussian),
             f(r.ssim_gray_uniform),
             f(r.lpips_alex),

@@ -5,10 +5,10 @@
 //! sums), so shards of a large evaluation merge exactly into what one pass gives.
 //!
 //! The trace term uses `tr √(Σa Σb) = Σ √μᵢ` over the eigenvalues of the symmetric PSD matrix
-//! `Bᵀ Σb B`, where `Σa = B Bᵀ` comes from the eigendecomposition of `Σa` restricted to its
-//! numerically non-zero eigenvalues. Unlike a general matrix square root of the non-symmetric
-//! product, this stays exact and real when the covariances are rank-deficient (fewer videos than
-//! feature dimensions), which is the usual case for FVD on small sets.
+//! `Fᵀ Σb F`, where `Σa = F Fᵀ` is a Cholesky factor, or, when `Σa` is rank-deficient (fewer videos
+//! than feature dimensions, the usual case for FVD on small sets), the factor `V_r Λ_r^½` from its
+//! eigendecomposition restricted to the non-zero spectrum. Unlike a general matrix square root of
+//! the non-symmetric product, this stays exact and real on singular covariances.
 
 use crate::error::{Result, invalid};
 use faer::{Mat, Side};
@@ -78,7 +78,10 @@ impl FeatureStats {
                 self.dim
             )));
         }
-        if let Some(i) = x.iter().position(|v| !(v.is_finite() && f64::from(v.abs()) <= MAX_ABS)) {
+        if let Some(i) = x
+            .iter()
+            .position(|v| !(v.is_finite() && f64::from(v.abs()) <= MAX_ABS))
+        {
             return Err(invalid(format!(
                 "feature value {i} is {} (expected a finite value of magnitude <= {MAX_ABS})",
                 x[i]
@@ -99,20 +102,32 @@ impl FeatureStats {
 
     /// Combines the statistics of two disjoint sets.
     pub fn merge(&mut self, other: &FeatureStats) -> Result<()> {
-        if other.dim != self.dim || other.sum.len() != self.sum.len() || other.outer.len() != self.outer.len() {
+        if other.dim != self.dim
+            || other.sum.len() != self.sum.len()
+            || other.outer.len() != self.outer.len()
+        {
             return Err(invalid(format!(
                 "cannot merge feature statistics of width {} into width {}",
                 other.dim, self.dim
             )));
         }
         self.count += other.count;
-        self.sum.iter_mut().zip(&other.sum).for_each(|(a, b)| *a += b);
-        self.outer.iter_mut().zip(&other.outer).for_each(|(a, b)| *a += b);
+        self.sum
+            .iter_mut()
+            .zip(&other.sum)
+            .for_each(|(a, b)| *a += b);
+        self.outer
+            .iter_mut()
+            .zip(&other.outer)
+            .for_each(|(a, b)| *a += b);
         Ok(())
     }
 
     pub fn mean(&self) -> Vec<f64> {
-        self.sum.iter().map(|&s| s as f64 / SCALE / self.count as f64).collect()
+        self.sum
+            .iter()
+            .map(|&s| s as f64 / SCALE / self.count as f64)
+            .collect()
     }
 
     /// Covariance matrix (row-major) under the given convention.
@@ -147,7 +162,10 @@ impl FeatureStats {
 /// Fréchet distance between the Gaussians of two feature sets.
 pub fn frechet_distance(a: &FeatureStats, b: &FeatureStats, convention: Covariance) -> Result<f64> {
     if a.dim != b.dim {
-        return Err(invalid(format!("feature widths differ: {} and {}", a.dim, b.dim)));
+        return Err(invalid(format!(
+            "feature widths differ: {} and {}",
+            a.dim, b.dim
+        )));
     }
     let (ma, mb) = (a.mean(), b.mean());
     let (ca, cb) = (a.covariance(convention)?, b.covariance(convention)?);
@@ -164,29 +182,49 @@ pub fn frechet_from_moments(mu_a: &[f64], cov_a: &[f64], mu_b: &[f64], cov_b: &[
     mean_term + trace(cov_a) + trace(cov_b) - 2.0 * trace_sqrt_product(&sa, &sb)
 }
 
-/// `tr √(A B)` for symmetric PSD `A`, `B`.
+/// `tr √(A B)` for symmetric PSD `A`, `B`: `Σ √μᵢ` over the eigenvalues `μ` of `Fᵀ B F` for any
+/// factor `A = F Fᵀ` (they are the eigenvalues of `A B`). Full-rank `A` (enough samples) uses its
+/// Cholesky factor; a rank-deficient `A` uses `V_r Λ_r^½` from its eigendecomposition, keeping only
+/// the numerically non-zero eigenvalues.
 fn trace_sqrt_product(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
-    let d = a.nrows();
-    let Ok(eig) = a.self_adjoint_eigen(Side::Lower) else {
-        return f64::NAN;
+    let factor = match a.llt(Side::Lower) {
+        Ok(llt) if well_conditioned(llt.L()) => llt.L().to_owned(),
+        _ => match spectral_factor(a) {
+            Some(f) => f,
+            None => return f64::NAN,
+        },
     };
-    let vals = eig.S().column_vector();
-    let vecs = eig.U();
-    let max = (0..d).map(|i| vals[i]).fold(0.0f64, f64::max);
-    // Eigenvalues below this are round-off of a rank-deficient covariance.
-    let cutoff = max * d as f64 * f64::EPSILON;
-    let keep: Vec<usize> = (0..d).filter(|&i| vals[i] > cutoff).collect();
-    if keep.is_empty() {
+    if factor.ncols() == 0 {
         return 0.0;
     }
-    // B_r = V_r Λ_r^½  (d × r)
-    let br = Mat::<f64>::from_fn(d, keep.len(), |i, k| vecs[(i, keep[k])] * vals[keep[k]].sqrt());
-    let m = br.transpose() * b * &br;
+    let m = factor.transpose() * b * &factor;
     let m = Mat::<f64>::from_fn(m.nrows(), m.ncols(), |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
     let Ok(mu) = m.self_adjoint_eigenvalues(Side::Lower) else {
         return f64::NAN;
     };
     mu.iter().map(|&v| v.max(0.0).sqrt()).sum()
+}
+
+/// A Cholesky factor is trusted when no pivot is tiny next to the largest (else the matrix is
+/// numerically rank-deficient and the spectral factor is used).
+fn well_conditioned(l: faer::MatRef<'_, f64>) -> bool {
+    let d: Vec<f64> = (0..l.nrows()).map(|i| l[(i, i)]).collect();
+    let max = d.iter().copied().fold(0.0f64, f64::max);
+    d.iter().all(|&v| v.is_finite() && v > max * 1e-6)
+}
+
+/// `V_r Λ_r^½` (d × r) over the eigenvalues above round-off.
+fn spectral_factor(a: &Mat<f64>) -> Option<Mat<f64>> {
+    let d = a.nrows();
+    let eig = a.self_adjoint_eigen(Side::Lower).ok()?;
+    let vals = eig.S().column_vector();
+    let vecs = eig.U();
+    let max = (0..d).map(|i| vals[i]).fold(0.0f64, f64::max);
+    let cutoff = max * d as f64 * f64::EPSILON;
+    let keep: Vec<usize> = (0..d).filter(|&i| vals[i] > cutoff).collect();
+    Some(Mat::<f64>::from_fn(d, keep.len(), |i, k| {
+        vecs[(i, keep[k])] * vals[keep[k]].sqrt()
+    }))
 }
 
 #[cfg(test)]
@@ -217,7 +255,11 @@ mod tests {
     #[test]
     fn merged_stats_equal_one_pass() {
         let xs: Vec<Vec<f32>> = (0..7)
-            .map(|i| (0..4).map(|j| ((i * 5 + j * 3) % 7) as f32 * 0.377 - 1.1).collect())
+            .map(|i| {
+                (0..4)
+                    .map(|j| ((i * 5 + j * 3) % 7) as f32 * 0.377 - 1.1)
+                    .collect()
+            })
             .collect();
         let mut all = FeatureStats::new(4);
         let mut p1 = FeatureStats::new(4);

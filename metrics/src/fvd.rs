@@ -33,7 +33,10 @@ pub fn video_features(i3d: &I3d, video: &Video) -> Result<[f32; FEATURE_DIM]> {
     }
     let clip = &video.frames()[..CLIP_LEN];
     let features = i3d.features(&[clip])?;
-    features.into_iter().next().ok_or_else(|| invalid("I3D returned no features"))
+    features
+        .into_iter()
+        .next()
+        .ok_or_else(|| invalid("I3D returned no features"))
 }
 
 impl FvdAccumulator {

@@ -37,7 +37,15 @@ struct Unit {
 }
 
 impl Unit {
-    fn load(file: &WeightFile, name: &str, out: usize, inp: usize, kernel: [usize; 3], stride: [usize; 3], device: &Device) -> Result<Unit> {
+    fn load(
+        file: &WeightFile,
+        name: &str,
+        out: usize,
+        inp: usize,
+        kernel: [usize; 3],
+        stride: [usize; 3],
+        device: &Device,
+    ) -> Result<Unit> {
         let shape = [out, inp, kernel[0], kernel[1], kernel[2]];
         let mut w = file.values(&format!("{name}.conv.weight"), &shape)?;
         let mean = file.values(&format!("{name}.bn.mean"), &[out])?;
@@ -47,7 +55,9 @@ impl Unit {
         let mut bias = vec![0.0f32; out];
         for o in 0..out {
             let inv = 1.0 / (var[o] + BN_EPS).sqrt();
-            w[o * per_out..(o + 1) * per_out].iter_mut().for_each(|v| *v *= inv);
+            w[o * per_out..(o + 1) * per_out]
+                .iter_mut()
+                .for_each(|v| *v *= inv);
             bias[o] = beta[o] - mean[o] * inv;
         }
         Ok(Unit {
@@ -70,10 +80,21 @@ impl Unit {
         let (x, padding) = if symmetric {
             (x, pads.map(|(a, _)| a))
         } else {
-            (x.pad([(0, 0), (0, 0), pads[0], pads[1], pads[2]], PadMode::Constant(0.0)), [0; 3])
+            (
+                x.pad(
+                    [(0, 0), (0, 0), pads[0], pads[1], pads[2]],
+                    PadMode::Constant(0.0),
+                ),
+                [0; 3],
+            )
         };
         let options = ConvOptions::new(self.stride, padding, [1, 1, 1], 1);
-        burn::tensor::activation::relu(conv3d(x, self.weight.clone(), Some(self.bias.clone()), options))
+        burn::tensor::activation::relu(conv3d(
+            x,
+            self.weight.clone(),
+            Some(self.bias.clone()),
+            options,
+        ))
     }
 }
 
@@ -100,59 +121,91 @@ fn max_pool_same(x: Tensor<5>, kernel: [usize; 3], stride: [usize; 3]) -> Tensor
     z.reshape([b, c, t2, h2, w2])
 }
 
-/// An Inception block: four branches concatenated on channels.
+/// An Inception block: four branches concatenated on channels. The three 1×1×1 units that read
+/// the block input (branch 0, and the first units of branches 1 and 2) run as one convolution
+/// with their output channels stacked, then split: one pass over the input, one larger GEMM.
 struct Mixed {
-    b0: Unit,
-    b1a: Unit,
+    heads: Unit,
+    widths: [usize; 3],
     b1b: Unit,
-    b2a: Unit,
     b2b: Unit,
     b3: Unit,
 }
 
 impl Mixed {
-    fn load(file: &WeightFile, name: &str, inp: usize, out: [usize; 6], device: &Device) -> Result<Mixed> {
+    fn load(
+        file: &WeightFile,
+        name: &str,
+        inp: usize,
+        out: [usize; 6],
+        device: &Device,
+    ) -> Result<Mixed> {
         let one = [1, 1, 1];
         let three = [3, 3, 3];
-        let unit = |branch: &str, o, i, k| Unit::load(file, &format!("{name}.{branch}"), o, i, k, one, device);
+        let unit = |branch: &str, o, i, k| {
+            Unit::load(file, &format!("{name}.{branch}"), o, i, k, one, device)
+        };
+        let b0 = unit("Branch_0_Conv3d_0a_1x1", out[0], inp, one)?;
+        let b1a = unit("Branch_1_Conv3d_0a_1x1", out[1], inp, one)?;
+        let b2a = unit("Branch_2_Conv3d_0a_1x1", out[3], inp, one)?;
+        let heads = Unit {
+            weight: Tensor::cat(vec![b0.weight, b1a.weight, b2a.weight], 0),
+            bias: Tensor::cat(vec![b0.bias, b1a.bias, b2a.bias], 0),
+            kernel: one,
+            stride: one,
+        };
         Ok(Mixed {
-            b0: unit("Branch_0_Conv3d_0a_1x1", out[0], inp, one)?,
-            b1a: unit("Branch_1_Conv3d_0a_1x1", out[1], inp, one)?,
+            heads,
+            widths: [out[0], out[1], out[3]],
             b1b: unit("Branch_1_Conv3d_0b_3x3", out[2], out[1], three)?,
-            b2a: unit("Branch_2_Conv3d_0a_1x1", out[3], inp, one)?,
             b2b: unit("Branch_2_Conv3d_0b_3x3", out[4], out[3], three)?,
             b3: unit("Branch_3_Conv3d_0b_1x1", out[5], inp, one)?,
         })
     }
 
     fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        let y0 = self.b0.forward(x.clone());
-        let y1 = self.b1b.forward(self.b1a.forward(x.clone()));
-        let y2 = self.b2b.forward(self.b2a.forward(x.clone()));
+        let [w0, w1, w2] = self.widths;
+        let heads = self.heads.forward(x.clone()); // (b, w0 + w1 + w2, t, h, w)
+        let y0 = heads.clone().narrow(1, 0, w0);
+        let y1 = self.b1b.forward(heads.clone().narrow(1, w0, w1));
+        let y2 = self.b2b.forward(heads.narrow(1, w0 + w1, w2));
         let y3 = self.b3.forward(max_pool_same(x, [3, 3, 3], [1, 1, 1]));
         Tensor::cat(vec![y0, y1, y2, y3], 1)
     }
 }
 
+/// A max-pool after a block: kernel and stride over (T, H, W).
+type Pool = Option<([usize; 3], [usize; 3])>;
+
 pub struct I3d {
     conv1a: Unit,
     conv2b: Unit,
     conv2c: Unit,
-    mixed: Vec<(Mixed, Option<([usize; 3], [usize; 3])>)>,
+    mixed: Vec<(Mixed, Pool)>,
     logits_w: Tensor<2>,
     logits_b: Tensor<1>,
     device: Device,
 }
 
 /// Inception blocks in order: name, input channels, branch widths, and the max-pool that follows.
-const BLOCKS: [(&str, usize, [usize; 6], Option<([usize; 3], [usize; 3])>); 9] = [
+const BLOCKS: [(&str, usize, [usize; 6], Pool); 9] = [
     ("Mixed_3b", 192, [64, 96, 128, 16, 32, 32], None),
-    ("Mixed_3c", 256, [128, 128, 192, 32, 96, 64], Some(([3, 3, 3], [2, 2, 2]))),
+    (
+        "Mixed_3c",
+        256,
+        [128, 128, 192, 32, 96, 64],
+        Some(([3, 3, 3], [2, 2, 2])),
+    ),
     ("Mixed_4b", 480, [192, 96, 208, 16, 48, 64], None),
     ("Mixed_4c", 512, [160, 112, 224, 24, 64, 64], None),
     ("Mixed_4d", 512, [128, 128, 256, 24, 64, 64], None),
     ("Mixed_4e", 512, [112, 144, 288, 32, 64, 64], None),
-    ("Mixed_4f", 528, [256, 160, 320, 32, 128, 128], Some(([2, 2, 2], [2, 2, 2]))),
+    (
+        "Mixed_4f",
+        528,
+        [256, 160, 320, 32, 128, 128],
+        Some(([2, 2, 2], [2, 2, 2])),
+    ),
     ("Mixed_5b", 832, [256, 160, 320, 32, 128, 128], None),
     ("Mixed_5c", 832, [384, 192, 384, 48, 128, 128], None),
 ];
@@ -169,14 +222,26 @@ impl I3d {
         for (name, inp, out, pool) in BLOCKS {
             mixed.push((Mixed::load(&file, name, inp, out, device)?, pool));
         }
-        let w = file.values("Logits_Conv3d_0c_1x1.conv.weight", &[FEATURE_DIM, 1024, 1, 1, 1])?;
+        let w = file.values(
+            "Logits_Conv3d_0c_1x1.conv.weight",
+            &[FEATURE_DIM, 1024, 1, 1, 1],
+        )?;
         Ok(I3d {
             conv1a: Unit::load(&file, "Conv3d_1a_7x7", 64, 3, [7, 7, 7], [2, 2, 2], device)?,
             conv2b: Unit::load(&file, "Conv3d_2b_1x1", 64, 64, [1, 1, 1], [1, 1, 1], device)?,
-            conv2c: Unit::load(&file, "Conv3d_2c_3x3", 192, 64, [3, 3, 3], [1, 1, 1], device)?,
+            conv2c: Unit::load(
+                &file,
+                "Conv3d_2c_3x3",
+                192,
+                64,
+                [3, 3, 3],
+                [1, 1, 1],
+                device,
+            )?,
             mixed,
             // (400, 1024) stored; used as x · Wᵀ
-            logits_w: Tensor::<2>::from_data(TensorData::new(w, [FEATURE_DIM, 1024]), device).transpose(),
+            logits_w: Tensor::<2>::from_data(TensorData::new(w, [FEATURE_DIM, 1024]), device)
+                .transpose(),
             logits_b: file.tensor("Logits_Conv3d_0c_1x1.conv.bias", [FEATURE_DIM], device)?,
             device: device.clone(),
         })
@@ -199,7 +264,8 @@ impl I3d {
         let spatial = x.reshape([b, c, t, h * w]).mean_dim(3).reshape([b, c, t]); // (b, c, t); h = w = 7
         let pairs = (spatial.clone().narrow(2, 0, t - 1) + spatial.narrow(2, 1, t - 1)) / 2.0; // (b, c, t-1)
         let tokens = pairs.swap_dims(1, 2); // (b, t-1, c)
-        let logits = tokens.matmul(self.logits_w.clone().unsqueeze::<3>()) + self.logits_b.clone().reshape([1, 1, FEATURE_DIM]);
+        let logits = tokens.matmul(self.logits_w.clone().unsqueeze::<3>())
+            + self.logits_b.clone().reshape([1, 1, FEATURE_DIM]);
         logits.mean_dim(1).reshape([b, FEATURE_DIM])
     }
 
@@ -214,7 +280,11 @@ impl I3d {
                 )));
             }
             let x = preprocess(&clip[..CLIP_LEN], &self.device);
-            let logits = self.forward(x).into_data().try_to_vec::<f32>().map_err(|e| invalid(format!("I3D output: {e:?}")))?;
+            let logits = self
+                .forward(x)
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| invalid(format!("I3D output: {e:?}")))?;
             let mut f = [0.0f32; FEATURE_DIM];
             f.copy_from_slice(&logits);
             out.push(f);
@@ -258,7 +328,11 @@ fn bilinear_taps(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
         .map(|o| {
             let p = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
             let i = (p.floor() as usize).min(src - 1);
-            let f = if i >= src - 1 { 0.0 } else { (p - i as f64) as f32 };
+            let f = if i >= src - 1 {
+                0.0
+            } else {
+                (p - i as f64) as f32
+            };
             (i, (i + 1).min(src - 1), f)
         })
         .collect()

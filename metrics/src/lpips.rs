@@ -65,7 +65,8 @@ impl Lpips {
             });
             heads.push(file.tensor(&format!("lin{i}.weight"), [1, out, 1, 1], device)?);
         }
-        let per_channel = |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), device);
+        let per_channel =
+            |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), device);
         Ok(Lpips {
             convs,
             heads,
@@ -84,7 +85,12 @@ impl Lpips {
                 x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]));
             }
             let options = ConvOptions::new([c.stride; 2], [c.padding; 2], [1, 1], 1);
-            x = burn::tensor::activation::relu(conv2d(x, c.weight.clone(), Some(c.bias.clone()), options));
+            x = burn::tensor::activation::relu(conv2d(
+                x,
+                c.weight.clone(),
+                Some(c.bias.clone()),
+                options,
+            ));
             feats.push(x.clone());
         }
         feats
@@ -117,7 +123,9 @@ impl Lpips {
             let ta = frames_to_tensor(ca, &self.device)?;
             let tb = frames_to_tensor(cb, &self.device)?;
             let d = self.forward(ta, tb).into_data();
-            let values = d.try_to_vec::<f32>().map_err(|e| invalid(format!("LPIPS output: {e:?}")))?;
+            let values = d
+                .try_to_vec::<f32>()
+                .map_err(|e| invalid(format!("LPIPS output: {e:?}")))?;
             out.extend(values.into_iter().map(f64::from));
         }
         Ok(out)
@@ -128,7 +136,9 @@ impl Lpips {
         check_pair(pred, reference)?;
         let (w, h) = pred.dimensions();
         if w < MIN_SIZE || h < MIN_SIZE {
-            return Err(invalid(format!("LPIPS needs frames of at least {MIN_SIZE}x{MIN_SIZE}, got {w}x{h}")));
+            return Err(invalid(format!(
+                "LPIPS needs frames of at least {MIN_SIZE}x{MIN_SIZE}, got {w}x{h}"
+            )));
         }
         let per_frame = self.frames(pred.frames(), reference.frames())?;
         Ok(per_frame.iter().sum::<f64>() / per_frame.len() as f64)
@@ -137,7 +147,10 @@ impl Lpips {
 
 /// RGB8 frames to `[B, 3, H, W]` in [-1, 1].
 pub fn frames_to_tensor(frames: &[Frame], device: &Device) -> Result<Tensor<4>> {
-    let (w, h) = frames.first().map(|f| f.dimensions()).ok_or_else(|| invalid("no frames"))?;
+    let (w, h) = frames
+        .first()
+        .map(|f| f.dimensions())
+        .ok_or_else(|| invalid("no frames"))?;
     let (w, h) = (w as usize, h as usize);
     let mut data = vec![0.0f32; frames.len() * 3 * h * w];
     for (i, f) in frames.iter().enumerate() {
@@ -148,5 +161,8 @@ pub fn frames_to_tensor(frames: &[Frame], device: &Device) -> Result<Tensor<4>> 
             }
         }
     }
-    Ok(Tensor::from_data(TensorData::new(data, [frames.len(), 3, h, w]), device))
+    Ok(Tensor::from_data(
+        TensorData::new(data, [frames.len(), 3, h, w]),
+        device,
+    ))
 }

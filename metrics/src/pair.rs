@@ -27,5 +27,9 @@ pub fn check_pair(pred: &Video, reference: &Video) -> Result<()> {
 
 /// One channel of a frame as f64 in [0, 1], row-major.
 pub(crate) fn channel_f64(frame: &wmunit_video::Frame, c: usize) -> Vec<f64> {
-    frame.as_raw().chunks_exact(3).map(|p| f64::from(p[c]) / 255.0).collect()
+    frame
+        .as_raw()
+        .chunks_exact(3)
+        .map(|p| f64::from(p[c]) / 255.0)
+        .collect()
 }

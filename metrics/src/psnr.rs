@@ -13,13 +13,22 @@ use wmunit_video::{Frame, Video};
 
 /// PSNR of one frame pair in dB.
 pub fn psnr_frame(a: &Frame, b: &Frame) -> f64 {
+    // Blocks of 8192 bytes keep the squared differences in u32 (8192·255² < 2³²), which the
+    // compiler vectorises; the block sums are exact in u64.
     let sse: u64 = a
         .as_raw()
-        .iter()
-        .zip(b.as_raw())
-        .map(|(&x, &y)| {
-            let d = i32::from(x) - i32::from(y);
-            (d * d) as u64
+        .chunks(8192)
+        .zip(b.as_raw().chunks(8192))
+        .map(|(ca, cb)| {
+            let block: u32 = ca
+                .iter()
+                .zip(cb)
+                .map(|(&x, &y)| {
+                    let d = u32::from(x.abs_diff(y));
+                    d * d
+                })
+                .sum();
+            u64::from(block)
         })
         .sum();
     // Exact integer sum, then one division: mse = sse / (n * 255^2) on [0, 1] data.
@@ -44,14 +53,21 @@ pub fn psnr_video(pred: &Video, reference: &Video) -> Result<VideoPsnr> {
         .zip(reference.frames())
         .map(|(a, b)| psnr_frame(a, b))
         .collect();
-    let finite: Vec<f64> = per_frame.iter().copied().filter(|v| v.is_finite()).collect();
+    let finite: Vec<f64> = per_frame
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
     let identical_frames = per_frame.len() - finite.len();
     let db = if finite.is_empty() {
         f64::INFINITY
     } else {
         finite.iter().sum::<f64>() / finite.len() as f64
     };
-    Ok(VideoPsnr { db, identical_frames })
+    Ok(VideoPsnr {
+        db,
+        identical_frames,
+    })
 }
 
 #[cfg(test)]

@@ -69,48 +69,83 @@ const K2: f64 = 0.03;
 
 /// Mean SSIM of one plane pair (values in [0, 1], row-major `h × w`).
 pub fn ssim_plane(x: &[f64], y: &[f64], w: usize, h: usize, variant: SsimVariant) -> Result<f64> {
-    let g = variant.window();
-    let taps = g.len();
+    let taps = variant.window().len();
     if w < taps || h < taps {
         return Err(invalid(format!(
             "frame {w}x{h} is smaller than the {taps}x{taps} SSIM window"
         )));
     }
-    let r = taps / 2;
+    let oh = h - (taps - 1);
+    let ow = w - (taps - 1);
+    // Two bands of output rows per plane keep both cores busy (the bands overlap by the window).
+    let bands = if oh >= 32 { 2 } else { 1 };
+    let per = oh.div_ceil(bands);
+    // Collected, then summed in order: results are bit-identical from run to run.
+    let sums: Vec<f64> = (0..bands)
+        .into_par_iter()
+        .map(|b| ssim_rows(x, y, w, variant, b * per, ((b + 1) * per).min(oh)))
+        .collect();
+    Ok(sums.iter().sum::<f64>() / (ow * oh) as f64)
+}
+
+/// Sum of the SSIM map over output rows `[start, end)` (output row `r` is centred on image row
+/// `r + radius`).
+fn ssim_rows(
+    x: &[f64],
+    y: &[f64],
+    w: usize,
+    variant: SsimVariant,
+    start: usize,
+    end: usize,
+) -> f64 {
+    let g = variant.window();
+    let taps = g.len();
     let cov_norm = variant.cov_norm(taps);
     let (c1, c2) = (K1 * K1, K2 * K2);
-    let ow = w - 2 * r;
-    let oh = h - 2 * r;
+    let ow = w - (taps - 1);
 
-    // Horizontal pass over every row for the five moments, on the interior columns only.
-    let mut hp = vec![0.0f64; 5 * h * ow];
-    for row in 0..h {
+    // Horizontal pass of the five moments, interior columns only, into a ring of the last `taps`
+    // rows: the working set stays in cache, and each image row is filtered once.
+    let mut ring = vec![0.0f64; 5 * taps * ow];
+    let mut prod = vec![0.0f64; 3 * w];
+    let mut filter_row = |row: usize, out: &mut [f64]| {
         let xr = &x[row * w..(row + 1) * w];
         let yr = &y[row * w..(row + 1) * w];
-        let (mx, rest) = hp[row * 5 * ow..(row + 1) * 5 * ow].split_at_mut(ow);
-        let (my, rest) = rest.split_at_mut(ow);
-        let (mxx, rest) = rest.split_at_mut(ow);
-        let (myy, mxy) = rest.split_at_mut(ow);
-        for (k, &gk) in g.iter().enumerate() {
-            let xs = &xr[k..k + ow];
-            let ys = &yr[k..k + ow];
-            for i in 0..ow {
-                let (a, b) = (xs[i], ys[i]);
-                mx[i] += gk * a;
-                my[i] += gk * b;
-                mxx[i] += gk * a * a;
-                myy[i] += gk * b * b;
-                mxy[i] += gk * a * b;
+        let (xx, rest) = prod.split_at_mut(w);
+        let (yy, xy) = rest.split_at_mut(w);
+        for i in 0..w {
+            xx[i] = xr[i] * xr[i];
+            yy[i] = yr[i] * yr[i];
+            xy[i] = xr[i] * yr[i];
+        }
+        out.iter_mut().for_each(|e| *e = 0.0);
+        for (src, dst) in [xr, yr, &*xx, &*yy, &*xy]
+            .into_iter()
+            .zip(out.chunks_exact_mut(ow))
+        {
+            for (k, &gk) in g.iter().enumerate() {
+                for (d, &s) in dst.iter_mut().zip(&src[k..k + ow]) {
+                    *d += gk * s;
+                }
             }
         }
+    };
+    for r in 0..taps - 1 {
+        filter_row(start + r, &mut ring[r * 5 * ow..(r + 1) * 5 * ow]);
     }
     // Vertical pass and the SSIM map, summed row by row.
     let mut total = 0.0f64;
     let mut v = vec![0.0f64; 5 * ow];
-    for orow in 0..oh {
+    for orow in 0..end - start {
+        let newest = (orow + taps - 1) % taps;
+        filter_row(
+            start + orow + taps - 1,
+            &mut ring[newest * 5 * ow..(newest + 1) * 5 * ow],
+        );
         v.iter_mut().for_each(|e| *e = 0.0);
         for (k, &gk) in g.iter().enumerate() {
-            let src = &hp[(orow + k) * 5 * ow..(orow + k + 1) * 5 * ow];
+            let slot = (orow + k) % taps;
+            let src = &ring[slot * 5 * ow..(slot + 1) * 5 * ow];
             for (d, s) in v.iter_mut().zip(src) {
                 *d += gk * s;
             }
@@ -132,7 +167,7 @@ pub fn ssim_plane(x: &[f64], y: &[f64], w: usize, h: usize, variant: SsimVariant
         }
         total += row_sum;
     }
-    Ok(total / (ow * oh) as f64)
+    total
 }
 
 /// skimage's `rgb2gray` luminance.
@@ -140,7 +175,9 @@ pub fn rgb_to_gray(frame: &Frame) -> Vec<f64> {
     frame
         .as_raw()
         .chunks_exact(3)
-        .map(|p| (0.2125 * f64::from(p[0]) + 0.7154 * f64::from(p[1]) + 0.0721 * f64::from(p[2])) / 255.0)
+        .map(|p| {
+            (0.2125 * f64::from(p[0]) + 0.7154 * f64::from(p[1]) + 0.0721 * f64::from(p[2])) / 255.0
+        })
         .collect()
 }
 
@@ -150,11 +187,11 @@ pub fn ssim_frame(a: &Frame, b: &Frame, variant: SsimVariant) -> Result<f64> {
     let (w, h) = (w as usize, h as usize);
     match variant {
         SsimVariant::Gaussian => {
-            let mut sum = 0.0;
-            for c in 0..3 {
-                sum += ssim_plane(&channel_f64(a, c), &channel_f64(b, c), w, h, variant)?;
-            }
-            Ok(sum / 3.0)
+            let per_channel = (0..3)
+                .into_par_iter()
+                .map(|c| ssim_plane(&channel_f64(a, c), &channel_f64(b, c), w, h, variant))
+                .collect::<Result<Vec<f64>>>()?;
+            Ok(per_channel.iter().sum::<f64>() / 3.0)
         }
         SsimVariant::GrayUniform => ssim_plane(&rgb_to_gray(a), &rgb_to_gray(b), w, h, variant),
     }

@@ -50,18 +50,39 @@ impl Summary {
 
     pub fn aggregate(&self) -> Aggregate {
         let n = self.count;
-        let std = if n > 1 { (self.m2 / (n - 1) as f64).sqrt() } else { 0.0 };
-        let ci95 = if n > 1 { t95(n - 1) * std / (n as f64).sqrt() } else { f64::NAN };
-        let mean = if n == 0 && self.infinite > 0 { f64::INFINITY } else if n == 0 { f64::NAN } else { self.mean };
-        Aggregate { count: n, mean, std, ci95, infinite: self.infinite }
+        let std = if n > 1 {
+            (self.m2 / (n - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        let ci95 = if n > 1 {
+            t95(n - 1) * std / (n as f64).sqrt()
+        } else {
+            f64::NAN
+        };
+        let mean = if n == 0 && self.infinite > 0 {
+            f64::INFINITY
+        } else if n == 0 {
+            f64::NAN
+        } else {
+            self.mean
+        };
+        Aggregate {
+            count: n,
+            mean,
+            std,
+            ci95,
+            infinite: self.infinite,
+        }
     }
 }
 
 /// Two-sided 95% quantile of Student's t with `dof` degrees of freedom.
 fn t95(dof: u64) -> f64 {
     const TABLE: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
-        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
     ];
     match dof {
         0 => f64::NAN,
@@ -70,7 +91,8 @@ fn t95(dof: u64) -> f64 {
         _ => {
             let z: f64 = 1.959_964;
             let n = dof as f64;
-            z + (z.powi(3) + z) / (4.0 * n) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * n * n)
+            z + (z.powi(3) + z) / (4.0 * n)
+                + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * n * n)
         }
     }
 }

@@ -11,6 +11,7 @@
 //! The flow is returned as `(dx, dy)` with `frame0(y, x) ≈ frame1(y + dy, x + dx)`.
 
 use crate::error::{Result, invalid};
+use rayon::prelude::*;
 
 /// Parameters of the solver; [`Default`] gives skimage's defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -189,8 +190,14 @@ fn reduce(image: &Gray) -> Gray {
 /// size ratio.
 fn resize_flow(flow: &Flow, width: usize, height: usize) -> Flow {
     let map = |n: usize, m: usize| -> Vec<usize> {
-        let zoom = if m > 1 { (n - 1) as f64 / (m - 1) as f64 } else { 0.0 };
-        (0..m).map(|o| ((o as f64 * zoom + 0.5).floor() as usize).min(n - 1)).collect()
+        let zoom = if m > 1 {
+            (n - 1) as f64 / (m - 1) as f64
+        } else {
+            0.0
+        };
+        (0..m)
+            .map(|o| ((o as f64 * zoom + 0.5).floor() as usize).min(n - 1))
+            .collect()
     };
     let mx = map(flow.width, width);
     let my = map(flow.height, height);
@@ -260,6 +267,87 @@ struct Dual {
     px: Vec<f32>,
 }
 
+/// Levels at least this large run their row loops on all cores.
+const PARALLEL_PIXELS: usize = 128 * 128;
+
+/// Runs `f(y, row)` over the rows of `out` (width `w`), in parallel on large images. Each row is
+/// computed independently, so the result does not depend on the split.
+fn for_rows(out: &mut [f32], w: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    if out.len() >= PARALLEL_PIXELS {
+        out.par_chunks_mut(w)
+            .enumerate()
+            .for_each(|(y, row)| f(y, row));
+    } else {
+        out.chunks_mut(w).enumerate().for_each(|(y, row)| f(y, row));
+    }
+}
+
+/// One projection step of the dual variable of `cur` (skimage's `reg_num_iter` loop body):
+/// `p ← (p − dt·∇cur) / (1 + (dt/θ)|∇cur|)` with forward differences (zero on the last row and
+/// column), then `cur ← base − div p` with backward differences and `p = 0` outside.
+fn dual_step(dual: &mut Dual, cur: &mut [f32], base: &[f32], w: usize, h: usize, dt: f32, f1: f32) {
+    let n = w * h;
+    // Branch-free inner loops (so they vectorise): the last column and last row, whose forward
+    // differences are zero, are handled apart.
+    let update = |y: usize, py: &mut [f32], px: &mut [f32], cur: &[f32]| {
+        let row = &cur[y * w..(y + 1) * w];
+        let step = |p: &mut f32, q: &mut f32, gy: f32, gx: f32| {
+            let norm = 1.0 + f1 * (gy * gy + gx * gx).sqrt();
+            *p = (*p - dt * gy) / norm;
+            *q = (*q - dt * gx) / norm;
+        };
+        if y + 1 < h {
+            let below = &cur[(y + 1) * w..(y + 2) * w];
+            for x in 0..w - 1 {
+                step(
+                    &mut py[x],
+                    &mut px[x],
+                    below[x] - row[x],
+                    row[x + 1] - row[x],
+                );
+            }
+            step(
+                &mut py[w - 1],
+                &mut px[w - 1],
+                below[w - 1] - row[w - 1],
+                0.0,
+            );
+        } else {
+            for x in 0..w - 1 {
+                step(&mut py[x], &mut px[x], 0.0, row[x + 1] - row[x]);
+            }
+            step(&mut py[w - 1], &mut px[w - 1], 0.0, 0.0);
+        }
+    };
+    let cur_ro: &[f32] = cur;
+    if n >= PARALLEL_PIXELS {
+        dual.py
+            .par_chunks_mut(w)
+            .zip(dual.px.par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, (py, px))| update(y, py, px, cur_ro));
+    } else {
+        for (y, (py, px)) in dual.py.chunks_mut(w).zip(dual.px.chunks_mut(w)).enumerate() {
+            update(y, py, px, cur_ro);
+        }
+    }
+    let (py, px) = (&dual.py, &dual.px);
+    for_rows(cur, w, |y, out| {
+        let i0 = y * w;
+        let (pyr, pxr, br) = (&py[i0..i0 + w], &px[i0..i0 + w], &base[i0..i0 + w]);
+        out[0] = br[0] - (pyr[0] + pxr[0]);
+        for x in 1..w {
+            out[x] = br[x] - (pyr[x] + pxr[x]) + pxr[x - 1];
+        }
+        if y > 0 {
+            let up = &py[i0 - w..i0];
+            for x in 0..w {
+                out[x] += up[x];
+            }
+        }
+    });
+}
+
 /// One pyramid level of skimage's `_tvl1`.
 fn solve(reference: &Gray, moving: &Gray, mut flow: Flow, params: &Tvl1Params) -> Flow {
     let (w, h) = (reference.width, reference.height);
@@ -269,13 +357,17 @@ fn solve(reference: &Gray, moving: &Gray, mut flow: Flow, params: &Tvl1Params) -
     let f1 = dt / params.tightness;
     let tol = params.tol * n as f32;
     let mut duals = [
-        Dual { py: vec![0.0; n], px: vec![0.0; n] },
-        Dual { py: vec![0.0; n], px: vec![0.0; n] },
+        Dual {
+            py: vec![0.0; n],
+            px: vec![0.0; n],
+        },
+        Dual {
+            py: vec![0.0; n],
+            px: vec![0.0; n],
+        },
     ];
     let mut aux = Flow::zeros(w, h);
     let mut first_aux = Flow::zeros(w, h);
-    let mut gyf = vec![0.0f32; n];
-    let mut gxf = vec![0.0f32; n];
 
     for _ in 0..params.num_warp {
         let warped = warp(moving, &flow);
@@ -293,17 +385,29 @@ fn solve(reference: &Gray, moving: &Gray, mut flow: Flow, params: &Tvl1Params) -
             .collect();
 
         for iter in 0..params.num_iter {
-            // Data term: pointwise thresholding step.
-            for i in 0..n {
-                let rho = rho0[i] + (gy[i] * flow.dy[i] + gx[i] * flow.dx[i]);
-                if rho.abs() <= f0 * ni[i] {
-                    aux.dy[i] = flow.dy[i] - rho * gy[i] / ni[i];
-                    aux.dx[i] = flow.dx[i] - rho * gx[i] / ni[i];
-                } else {
-                    let s = f0 * sign(rho);
-                    aux.dy[i] = flow.dy[i] - s * gy[i];
-                    aux.dx[i] = flow.dx[i] - s * gx[i];
+            // Data term: pointwise thresholding step (skimage's two masked updates, as one select).
+            let data_step = |i0: usize, ady: &mut [f32], adx: &mut [f32]| {
+                for (j, (ay, ax)) in ady.iter_mut().zip(adx.iter_mut()).enumerate() {
+                    let i = i0 + j;
+                    let rho = rho0[i] + (gy[i] * flow.dy[i] + gx[i] * flow.dx[i]);
+                    let (ty, tx) = if rho.abs() <= f0 * ni[i] {
+                        (rho * gy[i] / ni[i], rho * gx[i] / ni[i])
+                    } else {
+                        let s = f0 * sign(rho);
+                        (s * gy[i], s * gx[i])
+                    };
+                    *ay = flow.dy[i] - ty;
+                    *ax = flow.dx[i] - tx;
                 }
+            };
+            if n >= PARALLEL_PIXELS {
+                aux.dy
+                    .par_chunks_mut(w)
+                    .zip(aux.dx.par_chunks_mut(w))
+                    .enumerate()
+                    .for_each(|(y, (ady, adx))| data_step(y * w, ady, adx));
+            } else {
+                data_step(0, &mut aux.dy, &mut aux.dx);
             }
             if iter == 0 {
                 first_aux.dx.copy_from_slice(&aux.dx);
@@ -317,36 +421,17 @@ fn solve(reference: &Gray, moving: &Gray, mut flow: Flow, params: &Tvl1Params) -
                 };
                 cur.copy_from_slice(base);
                 for _ in 0..2 {
-                    forward_differences(cur, w, h, &mut gyf, &mut gxf);
-                    for i in 0..n {
-                        let norm = 1.0 + f1 * (gyf[i] * gyf[i] + gxf[i] * gxf[i]).sqrt();
-                        dual.py[i] = (dual.py[i] - dt * gyf[i]) / norm;
-                        dual.px[i] = (dual.px[i] - dt * gxf[i]) / norm;
-                    }
-                    // cur = base − div(p), with backward differences and p = 0 outside.
-                    for y in 0..h {
-                        for x in 0..w {
-                            let i = y * w + x;
-                            let mut d = -(dual.py[i] + dual.px[i]);
-                            if y > 0 {
-                                d += dual.py[i - w];
-                            }
-                            if x > 0 {
-                                d += dual.px[i - 1];
-                            }
-                            cur[i] = base[i] + d;
-                        }
-                    }
+                    dual_step(dual, cur, base, w, h, dt, f1);
                 }
             }
         }
-        let mut change = 0.0f32;
+        let mut change = 0.0f64;
         for i in 0..n {
             let ey = first_aux.dy[i] - flow.dy[i];
             let ex = first_aux.dx[i] - flow.dx[i];
-            change += ey * ey + ex * ex;
+            change += f64::from(ey * ey + ex * ex);
         }
-        if change < tol {
+        if change < f64::from(tol) {
             break;
         }
     }
@@ -363,17 +448,6 @@ fn sign(v: f32) -> f32 {
     }
 }
 
-/// Forward differences; the last row of `gy` and last column of `gx` are zero.
-fn forward_differences(f: &[f32], w: usize, h: usize, gy: &mut [f32], gx: &mut [f32]) {
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            gx[i] = if x + 1 < w { f[i + 1] - f[i] } else { 0.0 };
-            gy[i] = if y + 1 < h { f[i + w] - f[i] } else { 0.0 };
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -383,11 +457,16 @@ mod tests {
             .flat_map(|y| {
                 (0..w).map(move |x| {
                     let (fx, fy) = (x as f32 + shift_x, y as f32 + shift_y);
-                    0.5 + 0.25 * (fx * 0.31).sin() * (fy * 0.23).cos() + 0.2 * ((fx + fy) * 0.11).sin()
+                    0.5 + 0.25 * (fx * 0.31).sin() * (fy * 0.23).cos()
+                        + 0.2 * ((fx + fy) * 0.11).sin()
                 })
             })
             .collect();
-        Gray { width: w, height: h, data }
+        Gray {
+            width: w,
+            height: h,
+            data,
+        }
     }
 
     #[test]
@@ -405,14 +484,24 @@ mod tests {
                 count += 1;
             }
         }
-        assert!(err / (count as f32) < 0.1, "mean error {}", err / count as f32);
+        assert!(
+            err / (count as f32) < 0.1,
+            "mean error {}",
+            err / count as f32
+        );
     }
 
     #[test]
     fn pyramid_sizes_follow_skimage() {
-        let sizes: Vec<usize> = pyramid(&pattern(96, 96, 0.0, 0.0)).iter().map(|g| g.width).collect();
+        let sizes: Vec<usize> = pyramid(&pattern(96, 96, 0.0, 0.0))
+            .iter()
+            .map(|g| g.width)
+            .collect();
         assert_eq!(sizes, vec![24, 48, 96]);
-        let sizes: Vec<usize> = pyramid(&pattern(64, 64, 0.0, 0.0)).iter().map(|g| g.width).collect();
+        let sizes: Vec<usize> = pyramid(&pattern(64, 64, 0.0, 0.0))
+            .iter()
+            .map(|g| g.width)
+            .collect();
         assert_eq!(sizes, vec![32, 64]);
     }
 }

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 pub fn weights_dir() -> PathBuf {
     match std::env::var_os("WMUNIT_WEIGHTS_DIR") {
         Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("weights"),
+        None => Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("weights"),
     }
 }
 
@@ -59,7 +61,10 @@ impl WeightFile {
             )));
         }
         if view.dtype() != safetensors::Dtype::F32 {
-            return Err(self.error(format!("tensor `{key}` is {:?}, expected F32", view.dtype())));
+            return Err(self.error(format!(
+                "tensor `{key}` is {:?}, expected F32",
+                view.dtype()
+            )));
         }
         Ok(view
             .data()
@@ -69,7 +74,12 @@ impl WeightFile {
     }
 
     /// The tensor `key` on `device`, checked against the expected shape.
-    pub fn tensor<const D: usize>(&self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+    pub fn tensor<const D: usize>(
+        &self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<Tensor<D>> {
         let values = self.values(key, &shape)?;
         Ok(Tensor::from_data(TensorData::new(values, shape), device))
     }

@@ -8,18 +8,24 @@ pub(crate) fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, VideoError> {
     let mut files = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| VideoError::io(dir, e))? {
         let path = entry.map_err(|e| VideoError::io(dir, e))?.path();
-        let ext = path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase());
         if path.is_file() && matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg")) {
             files.push(path);
         }
     }
-    files.sort_by(|a, b| natural_key(a).cmp(&natural_key(b)));
+    files.sort_by_key(|a| natural_key(a));
     Ok(files)
 }
 
 /// Sort key that compares runs of digits by value.
 fn natural_key(path: &Path) -> Vec<(u8, u128, String)> {
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or_default();
     let mut key = Vec::new();
     let mut chars = name.chars().peekable();
     while let Some(&c) = chars.peek() {
@@ -42,7 +48,19 @@ fn natural_key(path: &Path) -> Vec<(u8, u128, String)> {
 }
 
 pub(crate) fn read_frame(path: &Path) -> Result<Frame, VideoError> {
-    let img = image::open(path).map_err(|e| VideoError::invalid(path, format!("cannot decode image: {e}")))?;
+    let img = image::open(path)
+        .map_err(|e| VideoError::invalid(path, format!("cannot decode image: {e}")))?;
+    // Colour videos only: a grayscale frame would silently become R = G = B and skew every metric.
+    let channels = img.color().channel_count();
+    if channels < 3 {
+        return Err(VideoError::invalid(
+            path,
+            format!(
+                "frame has {channels} channel(s) ({:?}); expected RGB (3 channels, or RGBA)",
+                img.color()
+            ),
+        ));
+    }
     Ok(img.into_rgb8())
 }
 
@@ -51,7 +69,10 @@ pub(crate) fn read(dir: &Path) -> Result<Video, VideoError> {
     if files.is_empty() {
         return Err(VideoError::invalid(dir, "folder holds no .png/.jpg frames"));
     }
-    let frames = files.iter().map(|f| read_frame(f)).collect::<Result<Vec<_>, _>>()?;
+    let frames = files
+        .iter()
+        .map(|f| read_frame(f))
+        .collect::<Result<Vec<_>, _>>()?;
     Video::new(frames, Video::DEFAULT_FPS).map_err(|e| VideoError::invalid(dir, e))
 }
 
@@ -79,7 +100,10 @@ pub(crate) fn write(dir: &Path, video: &Video) -> Result<(), VideoError> {
                 .filter_map(|e| e.ok())
                 .any(|e| e.path().extension().and_then(|x| x.to_str()) != Some("png"));
             if others {
-                return Err(VideoError::invalid(dir, "exists and holds files other than PNG frames; not replacing it"));
+                return Err(VideoError::invalid(
+                    dir,
+                    "exists and holds files other than PNG frames; not replacing it",
+                ));
             }
             std::fs::remove_dir_all(dir).map_err(|e| VideoError::io(dir, e))?;
         }

@@ -1,12 +1,16 @@
 //! Video I/O against ffmpeg's decoding of a real H.264 clip (reference data made by
 //! `tools/make_metric_refs.py`), and round trips through every writable format.
 
+#![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
+
 use sha2::{Digest, Sha256};
 use std::path::PathBuf;
 use wmunit_video::{Frame, Video, read_mp4_yuv420, read_video, write_video};
 
 fn data(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(rel)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel)
 }
 
 fn refs() -> serde_json::Value {
@@ -71,7 +75,9 @@ fn psnr(a: &Frame, b: &Frame) -> f64 {
 fn real_video(frames: usize, w: u32, h: u32) -> Video {
     let src = image::open(data("bbb_frame0.png")).unwrap().into_rgb8();
     let frames = (0..frames)
-        .map(|t| image::imageops::crop_imm(&src, 600 + 2 * t as u32, 300 + t as u32, w, h).to_image())
+        .map(|t| {
+            image::imageops::crop_imm(&src, 600 + 2 * t as u32, 300 + t as u32, w, h).to_image()
+        })
         .collect();
     Video::new(frames, 10.0).unwrap()
 }
@@ -119,20 +125,53 @@ fn bad_files_are_rejected_with_the_file_named() {
     // not a video at all
     let junk = dir.path().join("junk.mp4");
     std::fs::write(&junk, b"hello").unwrap();
-    assert!(read_video(&junk).unwrap_err().to_string().contains("junk.mp4"));
+    assert!(
+        read_video(&junk)
+            .unwrap_err()
+            .to_string()
+            .contains("junk.mp4")
+    );
     // unknown extension, empty folder, frames of different sizes
-    assert!(read_video(&dir.path().join("x.txt")).unwrap_err().to_string().contains("unknown video type"));
+    assert!(
+        read_video(&dir.path().join("x.txt"))
+            .unwrap_err()
+            .to_string()
+            .contains("unknown video type")
+    );
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
-    assert!(read_video(&empty).unwrap_err().to_string().contains("no .png/.jpg frames"));
+    assert!(
+        read_video(&empty)
+            .unwrap_err()
+            .to_string()
+            .contains("no .png/.jpg frames")
+    );
     let mixed = dir.path().join("mixed");
     std::fs::create_dir(&mixed).unwrap();
     Frame::new(8, 8).save(mixed.join("0.png")).unwrap();
     Frame::new(9, 8).save(mixed.join("1.png")).unwrap();
     let err = read_video(&mixed).unwrap_err().to_string();
     assert!(err.contains("frame 1 is 9x8"), "{err}");
+    // other containers go through ffmpeg; without it (or on junk) the error says so
+    let mkv = dir.path().join("junk.mkv");
+    std::fs::write(&mkv, b"not a video").unwrap();
+    let err = read_video(&mkv).unwrap_err().to_string();
+    assert!(err.contains("junk.mkv") && err.contains("ffmpeg"), "{err}");
+    // grayscale frames are not silently expanded to RGB
+    let gray = dir.path().join("gray");
+    std::fs::create_dir(&gray).unwrap();
+    image::GrayImage::new(8, 8)
+        .save(gray.join("0.png"))
+        .unwrap();
+    let err = read_video(&gray).unwrap_err().to_string();
+    assert!(
+        err.contains("0.png") && err.contains("expected RGB"),
+        "{err}"
+    );
     // odd sizes cannot be H.264
-    let err = write_video(&dir.path().join("odd.mp4"), &test_video(2, 9, 8)).unwrap_err().to_string();
+    let err = write_video(&dir.path().join("odd.mp4"), &test_video(2, 9, 8))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("even"), "{err}");
     assert!(!dir.path().join("odd.mp4").exists() && !dir.path().join("odd.mp4.partial").exists());
 }
