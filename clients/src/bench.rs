@@ -17,6 +17,9 @@ use wmunit_metrics::{Frame, epe, psnr, ssim};
 pub enum BenchCommand {
     /// Time every metric, next to the Python reference when it is installed.
     Metrics(MetricsArgs),
+    /// Tabletop benchmark generator speed: simulation and rendering on one core, and
+    /// whole-dataset writing (H.264 + parquet) on all cores.
+    Tabletop(crate::bench_tabletop::TabletopArgs),
 }
 
 #[derive(Args)]
@@ -73,13 +76,21 @@ fn frames() -> (Frame, Frame) {
     };
     let a = Frame::from_fn(256, 256, |x, y| {
         let (x, y) = (f64::from(x), f64::from(y));
-        let v = |p: f64| ((0.5 + 0.25 * (x * 0.07 + p).sin() * (y * 0.05 - p).cos() + 0.2 * ((x + y) * 0.013 * (1.0 + p)).sin()) * 255.0).clamp(0.0, 255.0) as u8;
+        let v = |p: f64| {
+            ((0.5
+                + 0.25 * (x * 0.07 + p).sin() * (y * 0.05 - p).cos()
+                + 0.2 * ((x + y) * 0.013 * (1.0 + p)).sin())
+                * 255.0)
+                .clamp(0.0, 255.0) as u8
+        };
         image::Rgb([v(0.0), v(1.0), v(2.0)])
     });
     let mut b = a.clone();
     for p in b.pixels_mut() {
         for c in 0..3 {
-            p.0[c] = (f64::from(p.0[c]) + noise() * 0.05 * 255.0 * 3.46).round().clamp(0.0, 255.0) as u8;
+            p.0[c] = (f64::from(p.0[c]) + noise() * 0.05 * 255.0 * 3.46)
+                .round()
+                .clamp(0.0, 255.0) as u8;
         }
     }
     (a, b)
@@ -92,7 +103,12 @@ fn reference_timings(args: &MetricsArgs) -> Option<std::collections::HashMap<Str
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tools/bench_metrics_ref.py");
     let out = std::process::Command::new(&args.python)
         .arg(&script)
-        .args(["--repeats", &args.repeats.to_string(), "--threads", &args.reference_threads.to_string()])
+        .args([
+            "--repeats",
+            &args.repeats.to_string(),
+            "--threads",
+            &args.reference_threads.to_string(),
+        ])
         .output();
     match out {
         Ok(o) if o.status.success() => Some(
@@ -107,7 +123,10 @@ fn reference_timings(args: &MetricsArgs) -> Option<std::collections::HashMap<Str
                 "reference skipped: `{} {}` failed: {}",
                 args.python,
                 script.display(),
-                String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or("")
+                String::from_utf8_lossy(&o.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("")
             );
             None
         }
@@ -119,13 +138,19 @@ fn reference_timings(args: &MetricsArgs) -> Option<std::collections::HashMap<Str
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
-    let BenchCommand::Metrics(args) = cmd;
+    let args = match cmd {
+        BenchCommand::Metrics(args) => args,
+        BenchCommand::Tabletop(args) => return crate::bench_tabletop::run(args),
+    };
     let (a, b) = frames();
     let device = wmunit_metrics::default_device();
     let lpips = Lpips::new(&device)?;
     let i3d = I3d::new(&device)?;
     let n = args.repeats;
-    eprintln!("timing ours ({} rayon threads)...", rayon::current_num_threads());
+    eprintln!(
+        "timing ours ({} rayon threads)...",
+        rayon::current_num_threads()
+    );
 
     let psnr_ms = median_ms(n, || {
         std::hint::black_box(psnr::psnr_frame(&a, &b));
@@ -133,7 +158,10 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     let ssim_ms = median_ms(n, || {
         std::hint::black_box(ssim::ssim_frame(&a, &b, ssim::SsimVariant::Gaussian).ok());
     });
-    let (ta, tb) = (frames_to_tensor(&[a.clone()], &device)?, frames_to_tensor(&[b.clone()], &device)?);
+    let (ta, tb) = (
+        frames_to_tensor(std::slice::from_ref(&a), &device)?,
+        frames_to_tensor(std::slice::from_ref(&b), &device)?,
+    );
     let lpips_ms = median_ms(n, || {
         std::hint::black_box(lpips.forward(ta.clone(), tb.clone()).into_data());
     });
@@ -147,7 +175,9 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         std::hint::black_box(frechet_from_moments(&mu_a, &cov_a, &mu_b, &cov_b));
     });
     let ga = epe::gray_frame(&a);
-    let shifted = Frame::from_fn(256, 256, |x, y| *a.get_pixel((x + 255) % 256, (y + 255) % 256));
+    let shifted = Frame::from_fn(256, 256, |x, y| {
+        *a.get_pixel((x + 255) % 256, (y + 255) % 256)
+    });
     let gb = epe::gray_frame(&shifted);
     let tvl1_ms = median_ms((n / 2).max(3), || {
         std::hint::black_box(optical_flow_tvl1(&ga, &gb, &Tvl1Params::default()).ok());
@@ -157,14 +187,21 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     let reference = reference_timings(&args);
     let rows = [
         ("psnr", "psnr_numpy_256x256x3", psnr_ms, 4.0),
-        ("ssim_gaussian", "ssim_gaussian_skimage_256x256x3", ssim_ms, 10.0),
+        (
+            "ssim_gaussian",
+            "ssim_gaussian_skimage_256x256x3",
+            ssim_ms,
+            10.0,
+        ),
         ("lpips_alex", "lpips_alex_jax_256x256_pair", lpips_ms, 2.0),
         ("i3d", "i3d_jax_16x224x224_clip", i3d_ms, 2.0),
         ("frechet_400", "sqrtm_scipy_400x400", frechet_ms, 4.0),
         ("tvl1", "tvl1_skimage_256x256_gray", tvl1_ms, 10.0),
     ]
     .map(|(metric, reference_name, ours_ms, target)| {
-        let reference_ms = reference.as_ref().and_then(|r| r.get(reference_name).copied());
+        let reference_ms = reference
+            .as_ref()
+            .and_then(|r| r.get(reference_name).copied());
         Row {
             metric,
             reference: reference_name,
@@ -174,11 +211,19 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             target,
         }
     });
-    println!("{:<14} {:>11} {:>14} {:>9} {:>8}", "metric", "ours (ms)", "reference (ms)", "speedup", "target");
+    println!(
+        "{:<14} {:>11} {:>14} {:>9} {:>8}",
+        "metric", "ours (ms)", "reference (ms)", "speedup", "target"
+    );
     for r in &rows {
-        let refer = r.reference_ms.map_or("-".to_string(), |v| format!("{v:.2}"));
+        let refer = r
+            .reference_ms
+            .map_or("-".to_string(), |v| format!("{v:.2}"));
         let speed = r.speedup.map_or("-".to_string(), |v| format!("{v:.1}x"));
-        println!("{:<14} {:>11.3} {:>14} {:>9} {:>7.0}x", r.metric, r.ours_ms, refer, speed, r.target);
+        println!(
+            "{:<14} {:>11.3} {:>14} {:>9} {:>7.0}x",
+            r.metric, r.ours_ms, refer, speed, r.target
+        );
     }
     if let Some(path) = &args.json {
         crate::write_atomic(path, serde_json::to_string_pretty(&rows)?.as_bytes())
@@ -192,7 +237,9 @@ fn random_moments(d: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let mut state = 12345u64;
     let mut gauss = move || {
         let mut u = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
         };
         let (u1, u2) = (u(), u());
@@ -200,7 +247,9 @@ fn random_moments(d: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
     };
     let mut moments = |n: usize, scale: f64, shift: f64| {
         let xs: Vec<f64> = (0..n * d).map(|_| gauss() * scale + shift).collect();
-        let mu: Vec<f64> = (0..d).map(|j| (0..n).map(|i| xs[i * d + j]).sum::<f64>() / n as f64).collect();
+        let mu: Vec<f64> = (0..d)
+            .map(|j| (0..n).map(|i| xs[i * d + j]).sum::<f64>() / n as f64)
+            .collect();
         let mut cov = vec![0.0; d * d];
         for i in 0..n {
             let row = &xs[i * d..(i + 1) * d];

@@ -53,8 +53,14 @@ fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
     let (i, n) = text
         .split_once('/')
         .with_context(|| format!("--shard `{text}`: expected i/n, e.g. 0/4"))?;
-    let i: usize = i.trim().parse().with_context(|| format!("--shard `{text}`: i is not a number"))?;
-    let n: usize = n.trim().parse().with_context(|| format!("--shard `{text}`: n is not a number"))?;
+    let i: usize = i
+        .trim()
+        .parse()
+        .with_context(|| format!("--shard `{text}`: i is not a number"))?;
+    let n: usize = n
+        .trim()
+        .parse()
+        .with_context(|| format!("--shard `{text}`: n is not a number"))?;
     if n == 0 || i >= n {
         bail!("--shard `{text}`: expected 0 <= i < n");
     }
@@ -78,11 +84,21 @@ fn emit(report: &EvalReport, out: Option<&PathBuf>, csv: Option<&PathBuf>) -> an
 fn print_summary(report: &EvalReport) {
     eprintln!("{} videos", report.videos);
     for (name, a) in &report.aggregates {
-        let extra = if a.infinite > 0 { format!(" ({} identical, +inf)", a.infinite) } else { String::new() };
-        eprintln!("  {name:<18} {:>10.5} ± {:.5} (95% CI, n={}){extra}", a.mean, a.ci95, a.count);
+        let extra = if a.infinite > 0 {
+            format!(" ({} identical, +inf)", a.infinite)
+        } else {
+            String::new()
+        };
+        eprintln!(
+            "  {name:<18} {:>10.5} ± {:.5} (95% CI, n={}){extra}",
+            a.mean, a.ci95, a.count
+        );
     }
     if let Some(f) = &report.fvd {
-        eprintln!("  {:<18} {:>10.3} (biased cov)   {:.3} (unbiased cov)", "fvd", f.biased, f.unbiased);
+        eprintln!(
+            "  {:<18} {:>10.3} (biased cov)   {:.3} (unbiased cov)",
+            "fvd", f.biased, f.unbiased
+        );
         if let Some(w) = &f.warning {
             eprintln!("  warning: {w}");
         }
@@ -94,9 +110,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         let reports = parts
             .iter()
             .map(|p| {
-                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-                serde_json::from_str::<EvalReport>(&text)
-                    .with_context(|| format!("{}: not a shard report of `wmunit eval`", p.display()))
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read {}", p.display()))?;
+                serde_json::from_str::<EvalReport>(&text).with_context(|| {
+                    format!("{}: not a shard report of `wmunit eval`", p.display())
+                })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
         let merged = eval::merge(&reports)?;

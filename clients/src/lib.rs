@@ -2,6 +2,8 @@
 //! parses and dispatches, so tests can run the real commands in-process.
 
 mod bench;
+mod bench_tabletop;
+mod data;
 mod eval;
 
 use clap::{Parser, Subcommand};
@@ -9,7 +11,11 @@ use std::ffi::OsString;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "wmunit", version, about = "WM-UniT: world model, tokenizer and metrics")]
+#[command(
+    name = "wmunit",
+    version,
+    about = "WM-UniT: world model, tokenizer and metrics"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -19,6 +25,9 @@ struct Cli {
 enum Command {
     /// Score predicted videos against reference videos (PSNR, SSIM, LPIPS, FVD, flow EPE).
     Eval(eval::EvalArgs),
+    /// Datasets: generate the tabletop benchmark, inspect LeRobot datasets.
+    #[command(subcommand)]
+    Data(data::DataCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -34,7 +43,11 @@ where
         Ok(cli) => cli,
         Err(e) => {
             let _ = e.print();
-            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
         }
     };
     init_logging();
@@ -50,6 +63,7 @@ where
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Eval(args) => eval::run(args),
+        Command::Data(cmd) => data::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     }
 }
@@ -57,7 +71,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("WMUNIT_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// Writes `contents` to `path` through a temporary file and a rename, so a failure never leaves a

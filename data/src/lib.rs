@@ -1,1 +1,22 @@
-//! Placeholder: this crate is not implemented yet (see the project's open issues).
+//! WM-UniT's data layer: LeRobot datasets (v2.0/v2.1) read and written, the embodiment registry
+//! with per-key normalisation and padding into UniT's unified 128-d vectors, training windows and
+//! rollout chunks, and the built-in two-embodiment tabletop benchmark.
+//!
+//! No burn dependency: models consume the plain vectors and frames produced here.
+
+pub mod embodiment;
+mod error;
+mod fsutil;
+pub mod lerobot;
+pub mod normalize;
+pub mod rng;
+pub mod tabletop;
+pub mod unified;
+pub mod window;
+
+pub use embodiment::{Embodiment, Encoding, Registry};
+pub use error::DataError;
+pub use lerobot::LeRobotDataset;
+pub use normalize::Normalizer;
+pub use unified::UNIFIED_DIM;
+pub use window::{LoadedEpisode, RolloutChunk, Window, WindowConfig};

@@ -28,7 +28,10 @@ pub(crate) fn read(path: &Path, what: &str) -> Result<Video, VideoError> {
     if !out.status.success() {
         return Err(VideoError::invalid(
             path,
-            format!("ffmpeg failed: {}", String::from_utf8_lossy(&out.stderr).trim()),
+            format!(
+                "ffmpeg failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
         ));
     }
     let per = (width * height * 3) as usize;
@@ -56,7 +59,9 @@ fn probe_stream(ffmpeg: &std::ffi::OsStr, path: &Path) -> Result<(u32, u32, f64)
             let (w, h) = tok.split_once('x')?;
             Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?))
         })
-        .ok_or_else(|| VideoError::invalid(path, format!("cannot read the frame size from `{line}`")))?;
+        .ok_or_else(|| {
+            VideoError::invalid(path, format!("cannot read the frame size from `{line}`"))
+        })?;
     let fps = line
         .split(',')
         .find_map(|part| part.trim().strip_suffix(" fps")?.parse::<f64>().ok())

@@ -12,14 +12,19 @@ pub(crate) fn read(path: &Path) -> Result<Video, VideoError> {
     let mut frames = Vec::new();
     let mut delay_ms = 0.0;
     for frame in decoder.into_frames() {
-        let frame = frame.map_err(|e| VideoError::invalid(path, format!("GIF frame {}: {e}", frames.len())))?;
+        let frame = frame
+            .map_err(|e| VideoError::invalid(path, format!("GIF frame {}: {e}", frames.len())))?;
         let (num, den) = frame.delay().numer_denom_ms();
         if frames.is_empty() && den > 0 {
             delay_ms = f64::from(num) / f64::from(den);
         }
         frames.push(image::DynamicImage::ImageRgba8(frame.into_buffer()).into_rgb8());
     }
-    let fps = if delay_ms > 0.0 { 1000.0 / delay_ms } else { Video::DEFAULT_FPS };
+    let fps = if delay_ms > 0.0 {
+        1000.0 / delay_ms
+    } else {
+        Video::DEFAULT_FPS
+    };
     Video::new(frames, fps).map_err(|e| VideoError::invalid(path, e))
 }
 

@@ -88,7 +88,10 @@ pub fn read_video(path: &Path) -> Result<Video, VideoError> {
 /// leaves a half-written video under the final name.
 pub fn write_video(path: &Path, video: &Video) -> Result<(), VideoError> {
     if video.is_empty() {
-        return Err(VideoError::invalid(path, "refusing to write a video with no frames"));
+        return Err(VideoError::invalid(
+            path,
+            "refusing to write a video with no frames",
+        ));
     }
     let ext = path
         .extension()
@@ -100,7 +103,9 @@ pub fn write_video(path: &Path, video: &Video) -> Result<(), VideoError> {
         None => folder::write(path, video),
         Some(other) => Err(VideoError::invalid(
             path,
-            format!("cannot write .{other}: expected .mp4, .gif, or a folder name without extension"),
+            format!(
+                "cannot write .{other}: expected .mp4, .gif, or a folder name without extension"
+            ),
         )),
     }
 }

@@ -1,10 +1,12 @@
 //! MP4 with H.264 video through OpenH264. Other codecs in MP4 go to `ffmpeg` when present.
 
 use crate::{Frame, Video, VideoError, ffmpeg};
-use openh264::decoder::Decoder;
-use openh264::encoder::{BitRate, Encoder, EncoderConfig, FrameRate, FrameType, QpRange, RateControlMode};
-use openh264::formats::{RgbSliceU8, YUVBuffer, YUVSource};
 use openh264::OpenH264API;
+use openh264::decoder::Decoder;
+use openh264::encoder::{
+    BitRate, Encoder, EncoderConfig, FrameRate, FrameType, QpRange, RateControlMode,
+};
+use openh264::formats::{RgbSliceU8, YUVBuffer, YUVSource};
 use std::io::BufReader;
 use std::path::Path;
 
@@ -34,18 +36,32 @@ fn open(path: &Path) -> Result<(mp4::Mp4Reader<BufReader<std::fs::File>>, H264Tr
         .find(|t| t.track_type().is_ok_and(|k| k == mp4::TrackType::Video));
     let Some(track) = video_track else {
         // Sample entries the mp4 crate does not know (e.g. av01) leave the track untyped.
-        return Ok((reader, H264Track::Other("an MP4 whose video codec is not H.264".into())));
+        return Ok((
+            reader,
+            H264Track::Other("an MP4 whose video codec is not H.264".into()),
+        ));
     };
     let Some(avc1) = track.trak.mdia.minf.stbl.stsd.avc1.as_ref() else {
-        let codec = track.box_type().map(|b| b.to_string()).unwrap_or_else(|_| "unknown".into());
-        return Ok((reader, H264Track::Other(format!("MP4 video with codec `{codec}`"))));
+        let codec = track
+            .box_type()
+            .map(|b| b.to_string())
+            .unwrap_or_else(|_| "unknown".into());
+        return Ok((
+            reader,
+            H264Track::Other(format!("MP4 video with codec `{codec}`")),
+        ));
     };
     let fps = match track.frame_rate() {
         f if f.is_finite() && f > 0.0 => f,
         _ => Video::DEFAULT_FPS,
     };
     let mut parameter_sets = Vec::new();
-    for nal in avc1.avcc.sequence_parameter_sets.iter().chain(&avc1.avcc.picture_parameter_sets) {
+    for nal in avc1
+        .avcc
+        .sequence_parameter_sets
+        .iter()
+        .chain(&avc1.avcc.picture_parameter_sets)
+    {
         parameter_sets.extend_from_slice(&START_CODE);
         parameter_sets.extend_from_slice(&nal.bytes);
     }
@@ -77,7 +93,12 @@ fn decode(
     else {
         return Ok(None);
     };
-    let mut decoder = Decoder::new().map_err(|e| VideoError::invalid(path, format!("OpenH264 decoder: {e}")))?;
+    // No flush after each packet: with B-frames (High profile, e.g. libx264 defaults) an early
+    // flush breaks the decoder's reordering; the remaining pictures are flushed at the end.
+    let config = openh264::decoder::DecoderConfig::new()
+        .flush_after_decode(openh264::decoder::Flush::NoFlush);
+    let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config)
+        .map_err(|e| VideoError::invalid(path, format!("OpenH264 decoder: {e}")))?;
     let mut produced = 0;
     let mut packet = Vec::new();
     for sample_id in 1..=sample_count {
@@ -86,17 +107,27 @@ fn decode(
         }
         let sample = reader
             .read_sample(track_id, sample_id)
-            .map_err(|e| VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)")))?
-            .ok_or_else(|| VideoError::invalid(path, format!("sample {sample_id} is missing (truncated file?)")))?;
+            .map_err(|e| {
+                VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)"))
+            })?
+            .ok_or_else(|| {
+                VideoError::invalid(
+                    path,
+                    format!("sample {sample_id} is missing (truncated file?)"),
+                )
+            })?;
         packet.clear();
         if sample_id == 1 {
             packet.extend_from_slice(&parameter_sets);
         }
         avcc_to_annex_b(&sample.bytes, length_size, &mut packet)
             .map_err(|e| VideoError::invalid(path, format!("sample {sample_id}: {e}")))?;
-        let decoded = decoder
-            .decode(&packet)
-            .map_err(|e| VideoError::invalid(path, format!("H.264 decoding failed at sample {sample_id}: {e}")))?;
+        let decoded = decoder.decode(&packet).map_err(|e| {
+            VideoError::invalid(
+                path,
+                format!("H.264 decoding failed at sample {sample_id}: {e}"),
+            )
+        })?;
         if let Some(yuv) = decoded {
             sink(&yuv);
             produced += 1;
@@ -117,7 +148,10 @@ pub(crate) fn read(path: &Path) -> Result<Video, VideoError> {
         Some(fps) => Video::new(frames, fps).map_err(|e| VideoError::invalid(path, e)),
         None => match open(path)?.1 {
             H264Track::Other(what) => ffmpeg::read(path, &what),
-            H264Track::Avc { .. } => Err(VideoError::invalid(path, "unreachable: H.264 track not decoded")),
+            H264Track::Avc { .. } => Err(VideoError::invalid(
+                path,
+                "unreachable: H.264 track not decoded",
+            )),
         },
     }
 }
@@ -162,10 +196,15 @@ fn avcc_to_annex_b(mut data: &[u8], length_size: usize, out: &mut Vec<u8>) -> Re
         if data.len() < length_size {
             return Err("truncated NAL length".into());
         }
-        let len = data[..length_size].iter().fold(0usize, |acc, &b| (acc << 8) | usize::from(b));
+        let len = data[..length_size]
+            .iter()
+            .fold(0usize, |acc, &b| (acc << 8) | usize::from(b));
         data = &data[length_size..];
         if len > data.len() {
-            return Err(format!("NAL unit of {len} bytes runs past the sample's {} bytes", data.len()));
+            return Err(format!(
+                "NAL unit of {len} bytes runs past the sample's {} bytes",
+                data.len()
+            ));
         }
         out.extend_from_slice(&START_CODE);
         out.extend_from_slice(&data[..len]);
@@ -205,13 +244,18 @@ fn annex_b_units(data: &[u8]) -> Vec<&[u8]> {
 pub(crate) fn write(path: &Path, video: &Video) -> Result<(), VideoError> {
     let (w, h) = video.dimensions();
     if w % 2 != 0 || h % 2 != 0 {
-        return Err(VideoError::invalid(path, format!("H.264 needs even frame sizes, got {w}x{h}")));
+        return Err(VideoError::invalid(
+            path,
+            format!("H.264 needs even frame sizes, got {w}x{h}"),
+        ));
     }
     let fps = video.fps;
     let config = EncoderConfig::new()
         .max_frame_rate(FrameRate::from_hz(fps as f32))
         .rate_control_mode(RateControlMode::Quality)
-        .bitrate(BitRate::from_bps((f64::from(w * h) * fps * 2.0).clamp(100_000.0, 4e8) as u32))
+        .bitrate(BitRate::from_bps(
+            (f64::from(w * h) * fps * 2.0).clamp(100_000.0, 4e8) as u32,
+        ))
         .qp(QpRange::new(0, 18))
         .skip_frames(false);
     let mut encoder = Encoder::with_api_config(OpenH264API::from_source(), config)
@@ -223,10 +267,11 @@ pub(crate) fn write(path: &Path, video: &Video) -> Result<(), VideoError> {
     let mut pps = None;
     let mut samples = Vec::with_capacity(video.len());
     for (i, frame) in video.frames().iter().enumerate() {
-        let yuv = YUVBuffer::from_rgb8_source(RgbSliceU8::new(frame.as_raw(), (w as usize, h as usize)));
-        let stream = encoder
-            .encode(&yuv)
-            .map_err(|e| VideoError::invalid(path, format!("H.264 encoding failed at frame {i}: {e}")))?;
+        let yuv =
+            YUVBuffer::from_rgb8_source(RgbSliceU8::new(frame.as_raw(), (w as usize, h as usize)));
+        let stream = encoder.encode(&yuv).map_err(|e| {
+            VideoError::invalid(path, format!("H.264 encoding failed at frame {i}: {e}"))
+        })?;
         let is_sync = matches!(stream.frame_type(), FrameType::IDR | FrameType::I);
         let bytes = stream.to_vec();
         let mut avcc = Vec::with_capacity(bytes.len());
@@ -241,7 +286,10 @@ pub(crate) fn write(path: &Path, video: &Video) -> Result<(), VideoError> {
             }
         }
         if avcc.is_empty() {
-            return Err(VideoError::invalid(path, format!("the encoder produced no picture for frame {i}")));
+            return Err(VideoError::invalid(
+                path,
+                format!("the encoder produced no picture for frame {i}"),
+            ));
         }
         samples.push(mp4::Mp4Sample {
             start_time: i as u64 * u64::from(duration),
@@ -267,7 +315,8 @@ pub(crate) fn write(path: &Path, video: &Video) -> Result<(), VideoError> {
             .map_err(mp4_err)?,
         timescale: 1000,
     };
-    let mut writer = mp4::Mp4Writer::write_start(std::io::BufWriter::new(file), &config).map_err(mp4_err)?;
+    let mut writer =
+        mp4::Mp4Writer::write_start(std::io::BufWriter::new(file), &config).map_err(mp4_err)?;
     writer
         .add_track(&mp4::TrackConfig {
             track_type: mp4::TrackType::Video,
@@ -296,9 +345,14 @@ mod tests {
 
     #[test]
     fn annex_b_round_trip() {
-        let stream = [0, 0, 0, 1, 0x67, 1, 2, 0, 0, 1, 0x68, 3, 0, 0, 0, 1, 0x65, 4, 5, 6];
+        let stream = [
+            0, 0, 0, 1, 0x67, 1, 2, 0, 0, 1, 0x68, 3, 0, 0, 0, 1, 0x65, 4, 5, 6,
+        ];
         let units = annex_b_units(&stream);
-        assert_eq!(units, vec![&[0x67, 1, 2][..], &[0x68, 3][..], &[0x65, 4, 5, 6][..]]);
+        assert_eq!(
+            units,
+            vec![&[0x67, 1, 2][..], &[0x68, 3][..], &[0x65, 4, 5, 6][..]]
+        );
         let mut avcc = Vec::new();
         for u in &units {
             avcc.extend_from_slice(&(u.len() as u32).to_be_bytes());

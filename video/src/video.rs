@@ -34,7 +34,13 @@ impl Video {
     }
 
     /// Builds a video from packed RGB8 bytes `[T, H, W, 3]`.
-    pub fn from_rgb8(data: &[u8], frames: usize, height: u32, width: u32, fps: f64) -> Result<Video, String> {
+    pub fn from_rgb8(
+        data: &[u8],
+        frames: usize,
+        height: u32,
+        width: u32,
+        fps: f64,
+    ) -> Result<Video, String> {
         let per = height as usize * width as usize * 3;
         if data.len() != per * frames {
             return Err(format!(

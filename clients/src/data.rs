@@ -1,0 +1,156 @@
+//! `wmunit data`: generate tabletop benchmark datasets and inspect LeRobot datasets.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use wmunit_data::LeRobotDataset;
+use wmunit_data::lerobot::Version;
+use wmunit_data::tabletop::{Config, GenRequest, Kind, Split, write_dataset};
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Generate a tabletop benchmark dataset (LeRobot v2 format).
+    Gen(GenArgs),
+    /// Summarise a LeRobot dataset: features, episodes, tasks, statistics.
+    Inspect(InspectArgs),
+}
+
+#[derive(Args)]
+pub struct GenArgs {
+    /// New dataset directory (must not exist).
+    #[arg(long)]
+    out: PathBuf,
+    /// `human` (hand) or `humanoid` (arm).
+    #[arg(long)]
+    embodiment: String,
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Same seed and split give the same scenes and motions for both embodiments.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frame size HEIGHTxWIDTH, up to 320 a side.
+    #[arg(long, default_value = "64x64")]
+    size: String,
+    /// train, test, unseen-colour, unseen-texture, unseen-shape or unseen-combo.
+    #[arg(long, default_value = "train")]
+    split: String,
+    #[arg(long, default_value_t = 10.0)]
+    fps: f64,
+    /// LeRobot codebase version to write: v2.0 or v2.1.
+    #[arg(long, default_value = "v2.1")]
+    version: String,
+}
+
+#[derive(Args)]
+pub struct InspectArgs {
+    dataset: PathBuf,
+}
+
+pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
+    match cmd {
+        DataCommand::Gen(args) => generate(args),
+        DataCommand::Inspect(args) => inspect(args),
+    }
+}
+
+fn generate(args: GenArgs) -> anyhow::Result<()> {
+    let kind = Kind::parse(&args.embodiment)
+        .map_err(anyhow::Error::msg)
+        .context("--embodiment")?;
+    let split = Split::parse(&args.split)
+        .map_err(anyhow::Error::msg)
+        .context("--split")?;
+    let version = match args.version.as_str() {
+        "v2.0" | "2.0" => Version::V2_0,
+        "v2.1" | "2.1" => Version::V2_1,
+        other => anyhow::bail!("--version {other}: expected v2.0 or v2.1"),
+    };
+    if !(args.fps.is_finite() && args.fps > 0.0) {
+        anyhow::bail!("--fps {}: expected a positive number", args.fps);
+    }
+    let config = Config {
+        fps: args.fps,
+        ..Config::default()
+    }
+    .with_size(&args.size)
+    .map_err(anyhow::Error::msg)
+    .context("--size")?;
+    let request = GenRequest {
+        out: args.out.clone(),
+        kind,
+        split,
+        episodes: args.episodes,
+        seed: args.seed,
+        config,
+        version,
+    };
+    let bar = ProgressBar::new(args.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} {bar:40} {pos}/{len} episodes ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(format!("{} {}", kind.name(), split.name()));
+    let report = write_dataset(&request, |n| bar.set_position(n as u64))?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {}: {} episodes, {} frames, scripted success {:.1}%, {:.1} s ({:.0} frames/s)",
+        args.out.display(),
+        report.episodes,
+        report.frames,
+        100.0 * report.success_rate,
+        report.seconds,
+        report.frames as f64 / report.seconds.max(1e-9)
+    );
+    Ok(())
+}
+
+fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    let ds = LeRobotDataset::open(&args.dataset)?;
+    let info = &ds.info;
+    println!(
+        "{} ({}), {} fps",
+        args.dataset.display(),
+        info.codebase_version,
+        info.fps
+    );
+    println!(
+        "{} episodes, {} frames, {} tasks, robot {}",
+        info.total_episodes,
+        info.total_frames,
+        ds.tasks.len(),
+        info.robot_type.as_deref().unwrap_or("?")
+    );
+    for (name, f) in &info.features {
+        let stats = ds.stats.get(name).map(|s| {
+            let fmt = |v: &[f64]| {
+                v.iter()
+                    .take(4)
+                    .map(|x| format!("{x:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            format!(
+                "  mean [{}{}]",
+                fmt(&s.mean),
+                if s.mean.len() > 4 { ", ..." } else { "" }
+            )
+        });
+        println!(
+            "  {name}: {} {:?}{}",
+            f.dtype,
+            f.shape,
+            stats.unwrap_or_default()
+        );
+    }
+    for t in ds.tasks.iter().take(5) {
+        println!("  task {}: {}", t.task_index, t.task);
+    }
+    if ds.tasks.len() > 5 {
+        println!("  ... {} more tasks", ds.tasks.len() - 5);
+    }
+    Ok(())
+}

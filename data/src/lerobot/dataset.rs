@@ -1,0 +1,301 @@
+//! Reading a LeRobot v2.0 / v2.1 dataset: metadata up front, episodes and their videos on demand.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use wmunit_video::{Frame, read_video};
+
+use super::info::Info;
+use super::meta::{
+    EpisodeMeta, EpisodeStats, FeatureStats, Modality, TaskMeta, read_json, read_jsonl,
+};
+use super::table::Table;
+use crate::DataError;
+
+pub const STATE: &str = "observation.state";
+pub const ACTION: &str = "action";
+pub const TIMESTAMP: &str = "timestamp";
+pub const FRAME_INDEX: &str = "frame_index";
+pub const EPISODE_INDEX: &str = "episode_index";
+pub const INDEX: &str = "index";
+pub const TASK_INDEX: &str = "task_index";
+
+/// LeRobot's tolerance between a row's timestamp and its video frame's time.
+pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-4;
+
+#[derive(Debug, Clone)]
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: Info,
+    pub episodes: Vec<EpisodeMeta>,
+    pub tasks: Vec<TaskMeta>,
+    /// Whole-dataset statistics per feature: `meta/stats.json`, or (v2.1) the aggregate of
+    /// `meta/episodes_stats.jsonl`.
+    pub stats: BTreeMap<String, FeatureStats>,
+    /// GR00T's `meta/modality.json` when present: named slices of state and action.
+    pub modality: Option<Modality>,
+}
+
+/// One episode's numeric columns, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub index: usize,
+    pub tasks: Vec<String>,
+    pub state_dim: usize,
+    pub state: Vec<f32>,
+    pub action_dim: usize,
+    pub action: Vec<f32>,
+    pub timestamp: Vec<f32>,
+    pub task_index: Vec<i64>,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.timestamp.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.timestamp.is_empty()
+    }
+
+    pub fn state_at(&self, t: usize) -> &[f32] {
+        &self.state[t * self.state_dim..(t + 1) * self.state_dim]
+    }
+
+    pub fn action_at(&self, t: usize) -> &[f32] {
+        &self.action[t * self.action_dim..(t + 1) * self.action_dim]
+    }
+}
+
+impl LeRobotDataset {
+    pub fn open(root: &Path) -> Result<LeRobotDataset, DataError> {
+        let meta = root.join("meta");
+        let info_path = meta.join("info.json");
+        if !info_path.is_file() {
+            return Err(DataError::invalid(format!(
+                "{}: not a LeRobot dataset (no meta/info.json)",
+                root.display()
+            )));
+        }
+        let info = Info::read(&info_path)?;
+        let episodes_path = meta.join("episodes.jsonl");
+        let mut episodes: Vec<EpisodeMeta> = read_jsonl(&episodes_path)?;
+        episodes.sort_by_key(|e| e.episode_index);
+        if episodes.len() != info.total_episodes {
+            return Err(DataError::malformed(
+                &info_path,
+                "total_episodes",
+                format!(
+                    "{} but meta/episodes.jsonl lists {}",
+                    info.total_episodes,
+                    episodes.len()
+                ),
+            ));
+        }
+        let tasks_path = meta.join("tasks.jsonl");
+        let tasks = if tasks_path.is_file() {
+            read_jsonl(&tasks_path)?
+        } else {
+            Vec::new()
+        };
+        let stats_path = meta.join("stats.json");
+        let episode_stats_path = meta.join("episodes_stats.jsonl");
+        let stats = if stats_path.is_file() {
+            read_json(&stats_path)?
+        } else if episode_stats_path.is_file() {
+            aggregate_episode_stats(&read_jsonl::<EpisodeStats>(&episode_stats_path)?)
+        } else {
+            BTreeMap::new()
+        };
+        let modality_path = meta.join("modality.json");
+        let modality = if modality_path.is_file() {
+            Some(read_json(&modality_path)?)
+        } else {
+            None
+        };
+        Ok(LeRobotDataset {
+            root: root.to_path_buf(),
+            info,
+            episodes,
+            tasks,
+            stats,
+            modality,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.episodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.episodes.is_empty()
+    }
+
+    fn meta_of(&self, episode: usize) -> Result<&EpisodeMeta, DataError> {
+        self.episodes
+            .iter()
+            .find(|e| e.episode_index == episode)
+            .ok_or_else(|| {
+                DataError::invalid(format!("{}: no episode {episode}", self.root.display()))
+            })
+    }
+
+    /// Reads and checks one episode's table.
+    pub fn episode(&self, episode: usize) -> Result<Episode, DataError> {
+        let meta = self.meta_of(episode)?;
+        let path = self.root.join(self.info.data_file(episode));
+        let table = Table::read(&path)?;
+        let n = table.rows();
+        if n != meta.length {
+            return Err(DataError::malformed(
+                &path,
+                "length",
+                format!("{n} rows but meta/episodes.jsonl says {}", meta.length),
+            ));
+        }
+        if n == 0 {
+            return Err(DataError::malformed(
+                &path,
+                TIMESTAMP,
+                "the episode has no frames",
+            ));
+        }
+        let column = |name: &str| -> Result<(usize, Vec<f32>), DataError> {
+            let (width, data) = table.floats(&path, name)?;
+            if let Some(f) = self.info.features.get(name)
+                && f.width() != width
+            {
+                return Err(DataError::malformed(
+                    &path,
+                    name,
+                    format!(
+                        "{width} values per row, meta/info.json declares shape {:?}",
+                        f.shape
+                    ),
+                ));
+            }
+            Ok((width, data.to_vec()))
+        };
+        let (state_dim, state) = column(STATE)?;
+        let (action_dim, action) = column(ACTION)?;
+        let (_, timestamp) = column(TIMESTAMP)?;
+        if let Some(i) = timestamp
+            .windows(2)
+            .position(|w| w[1].partial_cmp(&w[0]) != Some(std::cmp::Ordering::Greater))
+        {
+            return Err(DataError::malformed(
+                &path,
+                TIMESTAMP,
+                format!("not increasing at row {}", i + 1),
+            ));
+        }
+        let episode_index = table.ints(&path, EPISODE_INDEX)?;
+        if let Some(row) = episode_index.iter().position(|&e| e != episode as i64) {
+            return Err(DataError::malformed(
+                &path,
+                EPISODE_INDEX,
+                format!("row {row} holds {}, expected {episode}", episode_index[row]),
+            ));
+        }
+        let frame_index = table.ints(&path, FRAME_INDEX)?;
+        if let Some(row) = frame_index
+            .iter()
+            .enumerate()
+            .position(|(i, &f)| f != i as i64)
+        {
+            return Err(DataError::malformed(
+                &path,
+                FRAME_INDEX,
+                format!("row {row} holds {}, expected {row}", frame_index[row]),
+            ));
+        }
+        let task_index = table.get(TASK_INDEX).map_or(Ok(vec![0; n]), |_| {
+            table.ints(&path, TASK_INDEX).map(<[i64]>::to_vec)
+        })?;
+        Ok(Episode {
+            index: episode,
+            tasks: meta.tasks.clone(),
+            state_dim,
+            state,
+            action_dim,
+            action,
+            timestamp,
+            task_index,
+        })
+    }
+
+    pub fn video_path(&self, episode: usize, video_key: &str) -> Result<PathBuf, DataError> {
+        match self.info.features.get(video_key) {
+            Some(f) if f.is_video() => {}
+            _ => {
+                let keys: Vec<&str> = self.info.video_keys().collect();
+                return Err(DataError::invalid(format!(
+                    "{}: no video feature `{video_key}` (the dataset has {keys:?})",
+                    self.root.display()
+                )));
+            }
+        }
+        let rel = self.info.video_file(episode, video_key).unwrap_or_default();
+        Ok(self.root.join(rel))
+    }
+
+    /// The frames of `video_key` at each of the episode's timestamps.
+    pub fn frames(&self, episode: &Episode, video_key: &str) -> Result<Vec<Frame>, DataError> {
+        let path = self.video_path(episode.index, video_key)?;
+        let video = read_video(&path)?;
+        let fps = self.info.features[video_key]
+            .info
+            .as_ref()
+            .and_then(|i| i.get("video.fps"))
+            .and_then(|v| v.as_f64())
+            .unwrap_or(self.info.fps);
+        align_frames(&path, video.into_frames(), &episode.timestamp, fps)
+    }
+}
+
+/// Picks, for each timestamp, the decoded frame whose presentation time is within LeRobot's
+/// tolerance of it (frame `i` is shown at `i / fps` within an episode's own video).
+pub fn align_frames(
+    path: &Path,
+    frames: Vec<Frame>,
+    timestamps: &[f32],
+    fps: f64,
+) -> Result<Vec<Frame>, DataError> {
+    let mut out = Vec::with_capacity(timestamps.len());
+    for (row, &ts) in timestamps.iter().enumerate() {
+        let exact = f64::from(ts) * fps;
+        let index = exact.round();
+        if (index - exact).abs() / fps > TIMESTAMP_TOLERANCE_S || index < 0.0 {
+            return Err(DataError::malformed(
+                path,
+                TIMESTAMP,
+                format!("row {row}: {ts} s falls between frames at {fps} fps"),
+            ));
+        }
+        let frame = frames.get(index as usize).ok_or_else(|| {
+            DataError::malformed(
+                path,
+                TIMESTAMP,
+                format!(
+                    "row {row}: {ts} s needs frame {index}, the video has {} frames",
+                    frames.len()
+                ),
+            )
+        })?;
+        out.push(frame.clone());
+    }
+    Ok(out)
+}
+
+fn aggregate_episode_stats(episodes: &[EpisodeStats]) -> BTreeMap<String, FeatureStats> {
+    let mut keys: Vec<&String> = episodes.iter().flat_map(|e| e.stats.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter()
+        .filter_map(|k| {
+            let parts: Vec<&FeatureStats> =
+                episodes.iter().filter_map(|e| e.stats.get(k)).collect();
+            FeatureStats::aggregate(&parts).map(|s| (k.clone(), s))
+        })
+        .collect()
+}

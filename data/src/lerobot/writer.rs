@@ -1,0 +1,344 @@
+//! Writing a LeRobot v2.0 / v2.1 dataset episode by episode.
+//!
+//! Everything goes to `<root>.partial` and is renamed to `<root>` by [`DatasetWriter::finish`],
+//! so an interrupted run never leaves something that looks like a complete dataset.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use wmunit_video::{Video, write_video};
+
+use super::dataset::{ACTION, EPISODE_INDEX, FRAME_INDEX, INDEX, STATE, TASK_INDEX, TIMESTAMP};
+use super::info::{DEFAULT_DATA_PATH, DEFAULT_VIDEO_PATH, Feature, Info};
+use super::meta::{EpisodeMeta, EpisodeStats, FeatureStats, TaskMeta, jsonl_string};
+use super::table::{Column, Table};
+use crate::DataError;
+use crate::fsutil::write_string;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Version {
+    /// One `meta/stats.json` for the whole dataset.
+    V2_0,
+    /// Per-episode `meta/episodes_stats.jsonl`.
+    V2_1,
+}
+
+impl Version {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Version::V2_0 => "v2.0",
+            Version::V2_1 => "v2.1",
+        }
+    }
+}
+
+/// What every episode of the dataset has.
+#[derive(Debug, Clone)]
+pub struct DatasetSpec {
+    pub version: Version,
+    pub robot_type: String,
+    pub fps: f64,
+    pub state_names: Vec<String>,
+    pub action_names: Vec<String>,
+    /// Video streams: key (e.g. `observation.images.ego_view`), height, width.
+    pub videos: Vec<(String, u32, u32)>,
+    pub chunks_size: usize,
+    pub split: String,
+}
+
+/// One episode to append. `state` and `action` are row-major, one row per frame; every video
+/// has one frame per row.
+#[derive(Debug, Clone)]
+pub struct EpisodeData {
+    pub task: String,
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
+    pub videos: Vec<Video>,
+}
+
+pub struct DatasetWriter {
+    root: PathBuf,
+    partial: PathBuf,
+    spec: DatasetSpec,
+    episodes: Vec<EpisodeMeta>,
+    tasks: Vec<String>,
+    stats: Vec<EpisodeStats>,
+    frames: usize,
+}
+
+impl DatasetWriter {
+    /// Starts a dataset at `root`, which must not exist yet (nothing is overwritten).
+    pub fn create(root: &Path, spec: DatasetSpec) -> Result<DatasetWriter, DataError> {
+        if root.exists() {
+            return Err(DataError::invalid(format!(
+                "{}: already exists; refusing to overwrite a dataset",
+                root.display()
+            )));
+        }
+        if !(spec.fps.is_finite() && spec.fps > 0.0) || spec.chunks_size == 0 {
+            return Err(DataError::invalid("fps and chunks_size must be positive"));
+        }
+        let mut partial = root.as_os_str().to_owned();
+        partial.push(".partial");
+        let partial = PathBuf::from(partial);
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).map_err(|e| DataError::io(&partial, e))?;
+        }
+        std::fs::create_dir_all(partial.join("meta")).map_err(|e| DataError::io(&partial, e))?;
+        Ok(DatasetWriter {
+            root: root.to_path_buf(),
+            partial,
+            spec,
+            episodes: Vec::new(),
+            tasks: Vec::new(),
+            stats: Vec::new(),
+            frames: 0,
+        })
+    }
+
+    fn info(&self) -> Info {
+        let mut features = BTreeMap::new();
+        features.insert(
+            STATE.to_string(),
+            Feature::vector(self.spec.state_names.len(), Some(&self.spec.state_names)),
+        );
+        features.insert(
+            ACTION.to_string(),
+            Feature::vector(self.spec.action_names.len(), Some(&self.spec.action_names)),
+        );
+        features.insert(TIMESTAMP.to_string(), Feature::scalar("float32"));
+        for k in [FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX] {
+            features.insert(k.to_string(), Feature::scalar("int64"));
+        }
+        for (key, h, w) in &self.spec.videos {
+            features.insert(key.clone(), Feature::video(*h, *w, self.spec.fps));
+        }
+        let n = self.episodes.len();
+        Info {
+            codebase_version: self.spec.version.as_str().into(),
+            robot_type: Some(self.spec.robot_type.clone()),
+            total_episodes: n,
+            total_frames: self.frames,
+            total_tasks: self.tasks.len(),
+            total_videos: n * self.spec.videos.len(),
+            total_chunks: n.div_ceil(self.spec.chunks_size),
+            chunks_size: self.spec.chunks_size,
+            fps: self.spec.fps,
+            splits: BTreeMap::from([(self.spec.split.clone(), format!("0:{n}"))]),
+            data_path: DEFAULT_DATA_PATH.into(),
+            video_path: (!self.spec.videos.is_empty()).then(|| DEFAULT_VIDEO_PATH.into()),
+            features,
+        }
+    }
+
+    /// Appends one episode and returns its index.
+    pub fn add_episode(&mut self, episode: &EpisodeData) -> Result<usize, DataError> {
+        let (ds, da) = (self.spec.state_names.len(), self.spec.action_names.len());
+        let n = episode.state.len() / ds.max(1);
+        let index = self.episodes.len();
+        let what = |m: String| DataError::invalid(format!("episode {index}: {m}"));
+        if n == 0 || episode.state.len() != n * ds {
+            return Err(what(format!(
+                "state has {} values, expected a positive multiple of {ds}",
+                episode.state.len()
+            )));
+        }
+        if episode.action.len() != n * da {
+            return Err(what(format!(
+                "action has {} values, expected {n}x{da}",
+                episode.action.len()
+            )));
+        }
+        if let Some(bad) = episode
+            .state
+            .iter()
+            .chain(&episode.action)
+            .position(|v| !v.is_finite())
+        {
+            return Err(what(format!(
+                "non-finite value at flat position {bad} of state+action"
+            )));
+        }
+        if episode.videos.len() != self.spec.videos.len() {
+            return Err(what(format!(
+                "{} videos, expected {}",
+                episode.videos.len(),
+                self.spec.videos.len()
+            )));
+        }
+        for (video, (key, h, w)) in episode.videos.iter().zip(&self.spec.videos) {
+            if video.len() != n || video.dimensions() != (*w, *h) {
+                let (vw, vh) = video.dimensions();
+                return Err(what(format!(
+                    "video {key}: {} frames of {vw}x{vh}, expected {n} of {w}x{h}",
+                    video.len()
+                )));
+            }
+        }
+        let task_index = match self.tasks.iter().position(|t| t == &episode.task) {
+            Some(i) => i,
+            None => {
+                self.tasks.push(episode.task.clone());
+                self.tasks.len() - 1
+            }
+        };
+        let info = self.info();
+        let timestamp: Vec<f32> = (0..n).map(|i| (i as f64 / self.spec.fps) as f32).collect();
+        let ints = |f: &dyn Fn(usize) -> usize| Column::Int((0..n).map(|i| f(i) as i64).collect());
+        let table = Table {
+            columns: vec![
+                (
+                    STATE.into(),
+                    Column::Float {
+                        width: ds,
+                        list: true,
+                        data: episode.state.clone(),
+                    },
+                ),
+                (
+                    ACTION.into(),
+                    Column::Float {
+                        width: da,
+                        list: true,
+                        data: episode.action.clone(),
+                    },
+                ),
+                (
+                    TIMESTAMP.into(),
+                    Column::Float {
+                        width: 1,
+                        list: false,
+                        data: timestamp.clone(),
+                    },
+                ),
+                (FRAME_INDEX.into(), ints(&|i| i)),
+                (EPISODE_INDEX.into(), ints(&|_| index)),
+                (INDEX.into(), ints(&|i| self.frames + i)),
+                (TASK_INDEX.into(), ints(&|_| task_index)),
+            ],
+        };
+        table.write(&self.partial.join(info.data_file(index)))?;
+        let mut stats = BTreeMap::new();
+        let rows = |data: &[f32], w: usize| {
+            FeatureStats::of_rows(data.chunks_exact(w.max(1)).collect::<Vec<_>>())
+        };
+        stats.insert(STATE.to_string(), rows(&episode.state, ds));
+        stats.insert(ACTION.to_string(), rows(&episode.action, da));
+        stats.insert(TIMESTAMP.to_string(), rows(&timestamp, 1));
+        for (name, column) in &table.columns[3..] {
+            if let Column::Int(v) = column {
+                let f: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+                stats.insert(name.clone(), rows(&f, 1));
+            }
+        }
+        for (video, (key, _, _)) in episode.videos.iter().zip(&self.spec.videos) {
+            let path = self
+                .partial
+                .join(info.video_file(index, key).unwrap_or_default());
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+            }
+            write_video(&path, video)?;
+            stats.insert(key.clone(), image_stats(video));
+        }
+        self.episodes.push(EpisodeMeta {
+            episode_index: index,
+            tasks: vec![episode.task.clone()],
+            length: n,
+        });
+        self.stats.push(EpisodeStats {
+            episode_index: index,
+            stats,
+        });
+        self.frames += n;
+        Ok(index)
+    }
+
+    /// Writes an extra file under `meta/` (e.g. a generator's own per-episode records).
+    pub fn write_meta(&self, name: &str, text: &str) -> Result<(), DataError> {
+        write_string(&self.partial.join("meta").join(name), text)
+    }
+
+    /// Writes the metadata and moves the dataset to its final name.
+    pub fn finish(self) -> Result<PathBuf, DataError> {
+        if self.episodes.is_empty() {
+            return Err(DataError::invalid(format!(
+                "{}: no episodes were added",
+                self.root.display()
+            )));
+        }
+        let meta = self.partial.join("meta");
+        let info = self.info();
+        write_string(&meta.join("info.json"), &pretty(&info))?;
+        write_string(&meta.join("episodes.jsonl"), &jsonl_string(&self.episodes))?;
+        let tasks: Vec<TaskMeta> = self
+            .tasks
+            .iter()
+            .enumerate()
+            .map(|(i, t)| TaskMeta {
+                task_index: i,
+                task: t.clone(),
+            })
+            .collect();
+        write_string(&meta.join("tasks.jsonl"), &jsonl_string(&tasks))?;
+        match self.spec.version {
+            Version::V2_1 => write_string(
+                &meta.join("episodes_stats.jsonl"),
+                &jsonl_string(&self.stats),
+            )?,
+            Version::V2_0 => {
+                let mut all: BTreeMap<String, FeatureStats> = BTreeMap::new();
+                for key in self.stats[0].stats.keys() {
+                    let parts: Vec<&FeatureStats> =
+                        self.stats.iter().filter_map(|s| s.stats.get(key)).collect();
+                    if let Some(mut agg) = FeatureStats::aggregate(&parts) {
+                        agg.count = None; // v2.0's stats.json carries no counts
+                        all.insert(key.clone(), agg);
+                    }
+                }
+                write_string(&meta.join("stats.json"), &pretty(&all))?;
+            }
+        }
+        std::fs::rename(&self.partial, &self.root).map_err(|e| DataError::io(&self.root, e))?;
+        Ok(self.root)
+    }
+}
+
+fn pretty<T: serde::Serialize>(value: &T) -> String {
+    serde_json::to_string_pretty(value).unwrap_or_default() + "\n"
+}
+
+/// Per-channel statistics of a video's pixels in [0, 1], stored as LeRobot's `[3, 1, 1]`.
+fn image_stats(video: &Video) -> FeatureStats {
+    let mut min = [f64::INFINITY; 3];
+    let mut max = [f64::NEG_INFINITY; 3];
+    let mut sum = [0f64; 3];
+    let mut sq = [0f64; 3];
+    let mut n = 0u64;
+    for frame in video.frames() {
+        for px in frame.pixels() {
+            for c in 0..3 {
+                let v = f64::from(px.0[c]) / 255.0;
+                min[c] = min[c].min(v);
+                max[c] = max[c].max(v);
+                sum[c] += v;
+                sq[c] += v * v;
+            }
+            n += 1;
+        }
+    }
+    let nf = n.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / nf).collect();
+    FeatureStats {
+        min: min.to_vec(),
+        max: max.to_vec(),
+        std: sq
+            .iter()
+            .zip(&mean)
+            .map(|(s, m)| (s / nf - m * m).max(0.0).sqrt())
+            .collect(),
+        mean,
+        count: Some(video.len() as u64),
+        image_layout: true,
+    }
+}

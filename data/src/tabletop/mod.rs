@@ -1,0 +1,36 @@
+//! The tabletop benchmark: a deterministic top-down table on which a human hand and a humanoid
+//! arm do the same pick-and-place and push tasks with the same effect on the objects, so the
+//! other embodiment's video of any episode is known exactly (a ground-truth counterfactual).
+//!
+//! Pipeline: [`Scene::sample`] (objects, containers, texture, task for a split) →
+//! [`simulate`] (scripted noisy effector path + shared physics, embodiment-agnostic) →
+//! [`record`] (one embodiment's states, actions and rendered frames) → [`write_dataset`].
+
+mod agent;
+mod dataset;
+mod generate;
+mod hand;
+mod humanoid;
+mod physics;
+mod raster;
+mod render;
+mod scene;
+mod script;
+mod split;
+
+pub use agent::{Agent, Kind};
+pub use dataset::{
+    EpisodeRecord, GenReport, GenRequest, SCENES_FILE, VIDEO_KEY, read_records, write_dataset,
+};
+pub use generate::{
+    Config, Episode, Trajectory, agent_for, counterfactual, generate, record, render_frames,
+    replay, simulate,
+};
+pub use hand::Hand;
+pub use humanoid::Arm;
+pub use physics::{Effector, World};
+pub use scene::{
+    COLOURS, CONTAINER_COLOURS, Container, ContainerKind, Direction, Object, Scene, Shape, Task,
+    Texture,
+};
+pub use split::Split;
