@@ -5,6 +5,7 @@ mod bench;
 mod bench_tabletop;
 mod data;
 mod eval;
+mod tokenizer;
 
 use clap::{Parser, Subcommand};
 use std::ffi::OsString;
@@ -28,6 +29,9 @@ enum Command {
     /// Datasets: generate the tabletop benchmark, inspect LeRobot datasets.
     #[command(subcommand)]
     Data(data::DataCommand),
+    /// The UniT tokenizer: encode actions into features and codes.
+    #[command(subcommand)]
+    Tokenizer(tokenizer::TokenizerCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -64,6 +68,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Eval(args) => eval::run(args),
         Command::Data(cmd) => data::run(cmd),
+        Command::Tokenizer(cmd) => tokenizer::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     }
 }

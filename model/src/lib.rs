@@ -1,1 +1,4 @@
-//! Placeholder: this crate is not implemented yet (see the project's open issues).
+//! burn modules of WM-UniT: shared blocks (`nn`), the UniT tokenizer (`unit`).
+
+pub mod nn;
+pub mod unit;
