@@ -6,6 +6,7 @@ mod bench_tabletop;
 mod data;
 mod eval;
 mod tokenizer;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::ffi::OsString;
@@ -32,6 +33,9 @@ enum Command {
     /// The UniT tokenizer: encode actions into features and codes.
     #[command(subcommand)]
     Tokenizer(tokenizer::TokenizerCommand),
+    /// Training: the UniT tokenizer.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -69,6 +73,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Data(cmd) => data::run(cmd),
         Command::Tokenizer(cmd) => tokenizer::run(cmd),
+        Command::Train(cmd) => train::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     }
 }

@@ -90,33 +90,43 @@ impl LoadedEpisode {
         Ok(pad_state(&norm.encode_state(self.episode.state_at(t.min(self.len() - 1)))?).0)
     }
 
+    /// The window starting at row `t`.
+    pub fn window(
+        &self,
+        norm: &Normalizer,
+        t: usize,
+        config: WindowConfig,
+    ) -> Result<Window, DataError> {
+        if config.horizon == 0 {
+            return Err(DataError::invalid("window horizon must be positive"));
+        }
+        let last = self.len() - 1;
+        let t = t.min(last);
+        let (actions, action_mask) = self.actions(norm, t, config.horizon)?;
+        Ok(Window {
+            episode: self.episode.index,
+            t,
+            obs: self.frames[t].clone(),
+            goal: self.frames[(t + config.goal_offset).min(last)].clone(),
+            state: self.state(norm, t)?,
+            actions,
+            action_mask,
+            embodiment_id: norm.embodiment_id,
+        })
+    }
+
     /// All windows of the episode, one every `stride` frames.
     pub fn windows(
         &self,
         norm: &Normalizer,
         config: WindowConfig,
     ) -> Result<Vec<Window>, DataError> {
-        if config.horizon == 0 || config.stride == 0 {
-            return Err(DataError::invalid(
-                "window horizon and stride must be positive",
-            ));
+        if config.stride == 0 {
+            return Err(DataError::invalid("window stride must be positive"));
         }
-        let last = self.len() - 1;
         (0..self.len())
             .step_by(config.stride)
-            .map(|t| {
-                let (actions, action_mask) = self.actions(norm, t, config.horizon)?;
-                Ok(Window {
-                    episode: self.episode.index,
-                    t,
-                    obs: self.frames[t].clone(),
-                    goal: self.frames[(t + config.goal_offset).min(last)].clone(),
-                    state: self.state(norm, t)?,
-                    actions,
-                    action_mask,
-                    embodiment_id: norm.embodiment_id,
-                })
-            })
+            .map(|t| self.window(norm, t, config))
             .collect()
     }
 

@@ -355,3 +355,69 @@ fn dinov2_backbone_matches_hf() {
         );
     }
 }
+
+#[test]
+fn multi_scenario_training_loss_matches_official() {
+    let device = Device::flex();
+    let (model, _) = UnitTokenizer::load(&data().join("unit_tiny"), &device).unwrap();
+    let refs = Refs::open();
+    let mask = {
+        let (shape, m) = refs.ints("in.action_mask");
+        Tensor::<3>::from_data(
+            TensorData::new(m.iter().map(|&x| x as f32).collect::<Vec<_>>(), shape),
+            &device,
+        )
+    };
+    let l = wmunit_model::unit::train::multi_scenario_losses(&model, &input(&refs, &device), mask)
+        .unwrap();
+    assert_close(&refs, "ms.loss.vision", l.all.vision, TOL);
+    assert_close(&refs, "ms.loss.action", l.all.action, TOL);
+    assert_close(&refs, "ms.loss.vq", l.all.vq, TOL);
+    assert_close(&refs, "ms.loss.total", l.all.total, TOL);
+    let scalar = |name: &str| refs.floats(name).1[0];
+    for (name, ours) in [
+        ("ms.loss.both_vision", l.both.0),
+        ("ms.loss.both_action", l.both.1),
+        ("ms.loss.vision_only_vision", l.vision_only.0),
+        ("ms.loss.vision_only_action", l.vision_only.1),
+        ("ms.loss.action_only_vision", l.action_only.0),
+        ("ms.loss.action_only_action", l.action_only.1),
+    ] {
+        assert!(
+            (ours - scalar(name)).abs() < TOL,
+            "{name}: {ours} vs {}",
+            scalar(name)
+        );
+    }
+}
+
+#[test]
+fn gradients_reach_every_trained_part_and_a_step_lowers_the_loss() {
+    use burn::module::Module;
+    use burn::optim::{AdamWConfig, GradientsParams};
+    let device = Device::flex().autodiff();
+    let (model, _) = UnitTokenizer::load(&data().join("unit_tiny"), &device).unwrap();
+    let mut model = model.train();
+    let refs = Refs::open();
+    let mask = {
+        let (shape, m) = refs.ints("in.action_mask");
+        Tensor::<3>::from_data(
+            TensorData::new(m.iter().map(|&x| x as f32).collect::<Vec<_>>(), shape),
+            &device,
+        )
+    };
+    let batch = input(&refs, &device);
+    let mut optim = AdamWConfig::new().init();
+    let mut first = None;
+    let mut last = 0.0;
+    for _ in 0..5 {
+        let l =
+            wmunit_model::unit::train::multi_scenario_losses(&model, &batch, mask.clone()).unwrap();
+        last = l.all.total.clone().into_scalar::<f32>();
+        first.get_or_insert(last);
+        let grads = GradientsParams::from_grads(l.all.total.backward(), &model);
+        model = optim.step(1e-3, model, grads);
+    }
+    let first = first.unwrap();
+    assert!(last < first, "loss went {first} → {last}");
+}

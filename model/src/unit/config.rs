@@ -47,6 +47,9 @@ pub struct BackboneConfig {
     pub dinov2_path: Option<String>,
     #[serde(default)]
     pub dinov2_layer_index: Option<i64>,
+    /// Square input size of the backbone (this project's own configs).
+    #[serde(default)]
+    pub image_size: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -189,6 +192,14 @@ impl Default for LossWeights {
 }
 
 impl UnitConfig {
+    /// The tabletop benchmark's tokenizer (`model/configs/unit_tabletop.json`): the official
+    /// architecture at hidden 128 over the shipped AlexNet trunk, 12 embodiment slots.
+    pub fn tabletop() -> UnitConfig {
+        // The file is part of the crate and parsed by a test, so this cannot fail at run time.
+        UnitConfig::from_json(include_str!("../../configs/unit_tabletop.json"))
+            .unwrap_or_else(|e| panic!("unit_tabletop.json: {e}"))
+    }
+
     pub fn from_json(text: &str) -> Result<UnitConfig, serde_json::Error> {
         serde_json::from_str(text)
     }
@@ -260,5 +271,34 @@ impl UnitConfig {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_and_official_configs_parse() {
+        let t = UnitConfig::tabletop();
+        assert_eq!(
+            (t.hidden_size, t.num_embodiments(), t.vq_stages().len()),
+            (128, 12, 2)
+        );
+        t.validate().unwrap();
+        // The fusion default derivation of the official code when m_former_cfg is absent.
+        let f = FusionConfig {
+            num_layers: Some(4),
+            m_former_cfg: None,
+        }
+        .m_former(1024, 8);
+        assert_eq!(
+            (
+                f.vit.num_attention_heads,
+                f.vit.intermediate_size,
+                f.vit.num_hidden_layers
+            ),
+            (16, 4096, 4)
+        );
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod action_branch;
 pub mod action_decoder;
+pub mod alexnet;
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;
@@ -11,6 +12,7 @@ pub mod dinov2;
 pub mod fusion;
 pub mod rvq;
 pub mod tokenizer;
+pub mod train;
 pub mod vision_branch;
 pub mod vision_decoder;
 

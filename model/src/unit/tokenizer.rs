@@ -114,14 +114,14 @@ impl UnitTokenizer {
         })
     }
 
-    fn ids(&self, ids: Tensor<1, Int>) -> Tensor<1, Int> {
+    pub(crate) fn ids(&self, ids: Tensor<1, Int>) -> Tensor<1, Int> {
         match self.config.unified_embodiment_id {
             Some(u) => ids.zeros_like() + u,
             None => ids,
         }
     }
 
-    fn check(&self, input: &TokenizerInput) -> Result<(), UnitError> {
+    pub(crate) fn check(&self, input: &TokenizerInput) -> Result<(), UnitError> {
         let c = &self.config;
         let [b, t, a] = input.actions.dims();
         let bad = |field: &str, want: String, got: String| {
@@ -250,7 +250,7 @@ impl UnitTokenizer {
         self.bridge_projector.forward(quantized)
     }
 
-    fn decode_from(
+    pub(crate) fn decode_from(
         &self,
         up: Tensor<3>,
         state_features: Tensor<3>,

@@ -1,0 +1,306 @@
+//! `wmunit train tokenizer`: UniT cross-reconstruction training on LeRobot datasets (e.g. the
+//! tabletop benchmark's human and humanoid datasets), with the official multi-scenario rows,
+//! AdamW, gradient clipping, a warm-up + cosine schedule, checkpoints and resume.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::module::Module;
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use clap::{Args, Subcommand};
+use serde::{Deserialize, Serialize};
+use wmunit_data::rng::Rng;
+use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, WindowConfig};
+use wmunit_model::unit::alexnet::AlexNet;
+use wmunit_model::unit::backbone::VisualBackbone;
+use wmunit_model::unit::train::multi_scenario_losses;
+use wmunit_model::unit::{Presence, TokenizerInput, UnitConfig, UnitTokenizer};
+use wmunit_video::Frame;
+
+#[derive(Subcommand)]
+pub enum TrainCommand {
+    /// Train the UniT tokenizer (cross-reconstruction over vision and action).
+    Tokenizer(TokenizerArgs),
+}
+
+#[derive(Args)]
+pub struct TokenizerArgs {
+    /// LeRobot datasets (repeat); each one's `robot_type` names its embodiment.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Output checkpoint directory (config.json, model.safetensors, normalizers.json, train_state.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Official-format config.json; default: the tabletop config shipped with the model crate.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 200)]
+    save_every: usize,
+    #[arg(long, default_value_t = 20)]
+    log_every: usize,
+    /// Continue from the checkpoint in --out (weights and step; the optimizer state restarts).
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    seed: u64,
+    data: Vec<PathBuf>,
+}
+
+pub const NORMALIZERS_FILE: &str = "normalizers.json";
+const STATE_FILE: &str = "train_state.json";
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
+    let TrainCommand::Tokenizer(args) = cmd;
+    train_tokenizer(&args)
+}
+
+struct Source {
+    norm: Normalizer,
+    episodes: Vec<LoadedEpisode>,
+}
+
+/// ImageNet-normalised `[B, 3, S, S]` from RGB8 frames (bilinear resize to `size`).
+pub fn images_to_tensor(frames: &[&Frame], size: u32, device: &Device) -> Tensor<4> {
+    let mut v = Vec::with_capacity(frames.len() * 3 * (size * size) as usize);
+    for f in frames {
+        let r = if f.dimensions() == (size, size) {
+            (*f).clone()
+        } else {
+            image::imageops::resize(*f, size, size, image::imageops::FilterType::Triangle)
+        };
+        for c in 0..3 {
+            v.extend(
+                r.pixels()
+                    .map(|p| (f32::from(p.0[c]) / 255.0 - MEAN[c]) / STD[c]),
+            );
+        }
+    }
+    let s = size as usize;
+    Tensor::from_data(TensorData::new(v, [frames.len(), 3, s, s]), device)
+}
+
+fn load_sources(paths: &[PathBuf], registry: &Registry) -> anyhow::Result<Vec<Source>> {
+    let mut sources = Vec::new();
+    for path in paths {
+        let ds = LeRobotDataset::open(path)?;
+        let robot = ds.info.robot_type.clone().unwrap_or_default();
+        let e = registry
+            .resolve(&robot)
+            .with_context(|| format!("{}: robot_type `{robot}`", path.display()))?;
+        let norm = Normalizer::from_stats(
+            e,
+            ds.stats.get("observation.state"),
+            ds.stats.get("action"),
+            ds.modality.as_ref(),
+        )?;
+        let key = ds
+            .info
+            .video_keys()
+            .next()
+            .map(str::to_owned)
+            .with_context(|| format!("{}: no video feature", path.display()))?;
+        let mut episodes = Vec::with_capacity(ds.len());
+        for m in &ds.episodes {
+            episodes.push(LoadedEpisode::load(&ds, m.episode_index, &key)?);
+        }
+        eprintln!(
+            "{}: {} ({}), {} episodes",
+            path.display(),
+            e.name,
+            e.id,
+            episodes.len()
+        );
+        sources.push(Source { norm, episodes });
+    }
+    Ok(sources)
+}
+
+fn lr_at(step: usize, total: usize, peak: f64) -> f64 {
+    let warmup = (total / 20).max(1);
+    if step < warmup {
+        peak * (step + 1) as f64 / warmup as f64
+    } else {
+        let p = (step - warmup) as f64 / (total - warmup).max(1) as f64;
+        peak * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+fn save(
+    model: &UnitTokenizer,
+    out: &Path,
+    sources: &[Source],
+    state: &TrainState,
+) -> anyhow::Result<()> {
+    model.valid().save(out)?;
+    let norms: Vec<&Normalizer> = sources.iter().map(|s| &s.norm).collect();
+    crate::write_atomic(
+        &out.join(NORMALIZERS_FILE),
+        serde_json::to_string_pretty(&norms)?.as_bytes(),
+    )?;
+    crate::write_atomic(
+        &out.join(STATE_FILE),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )?;
+    Ok(())
+}
+
+fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
+    if args.batch == 0 || args.steps == 0 {
+        bail!("--batch and --steps must be positive");
+    }
+    let config = match &args.config {
+        Some(p) => UnitConfig::from_json(
+            &std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: not a UniT config", p.display()))?,
+        None => UnitConfig::tabletop(),
+    };
+    let image_size = config.backbone_cfg.image_size.unwrap_or(128) as u32;
+    let registry = Registry::builtin();
+    let sources = load_sources(&args.data, &registry)?;
+    for s in &sources {
+        if s.norm.embodiment_id as usize >= config.num_embodiments() {
+            bail!(
+                "embodiment {} (id {}) needs max_num_embodiments > {}",
+                s.norm.embodiment,
+                s.norm.embodiment_id,
+                s.norm.embodiment_id
+            );
+        }
+    }
+    let plain = Device::flex();
+    let device = plain.clone().autodiff();
+    let backbone = AlexNet::shipped(&plain)?;
+    let probe = backbone.features(images_to_tensor(
+        &[&sources[0].episodes[0].frames[0]],
+        image_size,
+        &plain,
+    ));
+    let num_patches = probe.dims()[1];
+    let (mut model, mut step) = if args.resume && args.out.join("model.safetensors").is_file() {
+        let (m, _) = UnitTokenizer::load(&args.out, &device)?;
+        let state: TrainState =
+            serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
+        eprintln!("resuming {} at step {}", args.out.display(), state.step);
+        (m, state.step)
+    } else {
+        (
+            UnitTokenizer::init(&config, backbone.feature_dim(), num_patches, &device)?,
+            0,
+        )
+    };
+    model = model.train();
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.95)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(1e-5)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
+        .init();
+    let window = WindowConfig::default();
+    let started = Instant::now();
+    let first = step;
+    while step < args.steps {
+        let mut rng = Rng::derive(args.seed, "tokenizer-batch", step as u64);
+        let mut windows = Vec::with_capacity(args.batch);
+        for _ in 0..args.batch {
+            let s = &sources[rng.below(sources.len())];
+            let ep = &s.episodes[rng.below(s.episodes.len())];
+            windows.push(ep.window(&s.norm, rng.below(ep.len()), window)?);
+        }
+        let b = windows.len();
+        let feats = |pick: &dyn Fn(&wmunit_data::Window) -> &Frame| -> Tensor<3> {
+            let frames: Vec<&Frame> = windows.iter().map(pick).collect();
+            let f = backbone.features(images_to_tensor(&frames, image_size, &plain));
+            Tensor::from_data(f.into_data(), &device)
+        };
+        let (t, a) = (window.horizon, wmunit_data::UNIFIED_DIM);
+        let flat = |f: &dyn Fn(&wmunit_data::Window) -> Vec<f32>| {
+            windows.iter().flat_map(f).collect::<Vec<f32>>()
+        };
+        let input = TokenizerInput {
+            actions: Tensor::from_data(
+                TensorData::new(flat(&|w| w.actions.clone()), [b, t, a]),
+                &device,
+            ),
+            state: Tensor::from_data(
+                TensorData::new(flat(&|w| w.state.clone()), [b, 1, a]),
+                &device,
+            ),
+            embodiment_id: Tensor::<1, Int>::from_ints(
+                windows
+                    .iter()
+                    .map(|w| i64::from(w.embodiment_id))
+                    .collect::<Vec<_>>()
+                    .as_slice(),
+                &device,
+            ),
+            presence: Presence::action_only(b),
+            obs_features: Some(feats(&|w| &w.obs)),
+            goal_features: Some(feats(&|w| &w.goal)),
+        };
+        let mask = Tensor::from_data(
+            TensorData::new(
+                flat(&|w| {
+                    w.action_mask
+                        .iter()
+                        .map(|&m| f32::from(u8::from(m)))
+                        .collect()
+                }),
+                [b, t, a],
+            ),
+            &device,
+        );
+        let losses = multi_scenario_losses(&model, &input, mask)?;
+        let total = losses.all.total.clone();
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
+        step += 1;
+        if step % args.log_every == 0 || step == args.steps {
+            let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
+            let rate = (step - first) as f64 / started.elapsed().as_secs_f64();
+            eprintln!(
+                "step {step}/{}  loss {:.4}  vision {:.4}  action {:.4}  vq {:.4}  action-only rows: vision {:.4} action {:.4}  {:.2} steps/s",
+                args.steps,
+                scalar(&losses.all.total),
+                scalar(&losses.all.vision),
+                scalar(&losses.all.action),
+                scalar(&losses.all.vq),
+                losses.action_only.0,
+                losses.action_only.1,
+                rate
+            );
+        }
+        if step % args.save_every == 0 || step == args.steps {
+            save(
+                &model,
+                &args.out,
+                &sources,
+                &TrainState {
+                    step,
+                    seed: args.seed,
+                    data: args.data.clone(),
+                },
+            )?;
+        }
+    }
+    println!("trained {} to step {step}", args.out.display());
+    Ok(())
+}

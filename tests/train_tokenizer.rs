@@ -1,0 +1,92 @@
+//! `wmunit data gen` → `wmunit train tokenizer` → resume, through the
+//! real CLI on real files (a few steps: this checks the pipeline, not convergence).
+
+#![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
+
+use std::process::ExitCode;
+
+fn run(args: &[&str]) -> ExitCode {
+    wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
+}
+
+#[test]
+fn train_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    for kind in ["human", "humanoid"] {
+        assert_eq!(
+            run(&[
+                "data",
+                "gen",
+                "--out",
+                &p(kind),
+                "--embodiment",
+                kind,
+                "--episodes",
+                "3",
+                "--seed",
+                "1"
+            ]),
+            ExitCode::SUCCESS
+        );
+    }
+    let (out, human, humanoid) = (p("tok"), p("human"), p("humanoid"));
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec![
+            "train",
+            "tokenizer",
+            "--data",
+            &human,
+            "--data",
+            &humanoid,
+            "--out",
+            &out,
+        ];
+        args.extend([
+            "--steps",
+            steps,
+            "--batch",
+            "2",
+            "--save-every",
+            "2",
+            "--log-every",
+            "1",
+        ]);
+        if resume {
+            args.push("--resume");
+        }
+        run(&args)
+    };
+    assert_eq!(train("2", false), ExitCode::SUCCESS);
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("tok/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["step"], 2);
+    let norms: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("tok/normalizers.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(norms[0]["embodiment"], "tabletop_human");
+    assert_eq!(train("3", true), ExitCode::SUCCESS);
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("tok/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["step"], 3, "resumed from step 2");
+    // Missing dataset: a clear failure, nothing written.
+    assert_ne!(
+        run(&[
+            "train",
+            "tokenizer",
+            "--data",
+            &p("nope"),
+            "--out",
+            &p("tok2"),
+            "--steps",
+            "1"
+        ]),
+        ExitCode::SUCCESS
+    );
+    assert!(!dir.path().join("tok2").exists());
+}
