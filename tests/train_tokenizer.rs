@@ -90,3 +90,55 @@ fn train_and_resume() {
     );
     assert!(!dir.path().join("tok2").exists());
 }
+
+#[test]
+fn autoencoder_trains_and_reports_reconstruction() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    assert_eq!(
+        run(&[
+            "data",
+            "gen",
+            "--out",
+            &p("d"),
+            "--embodiment",
+            "humanoid",
+            "--episodes",
+            "4",
+            "--seed",
+            "2"
+        ]),
+        ExitCode::SUCCESS
+    );
+    let args = [
+        "train",
+        "autoencoder",
+        "--data",
+        &p("d"),
+        "--out",
+        &p("ae"),
+        "--steps",
+        "10",
+        "--batch",
+        "2",
+        "--save-every",
+        "10",
+        "--log-every",
+        "5",
+    ];
+    assert_eq!(run(&args), ExitCode::SUCCESS);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("ae/report.json")).unwrap())
+            .unwrap();
+    // Ten steps check the pipeline (train, evaluate with the metrics crate, save), not quality.
+    let (psnr, ssim) = (
+        report["psnr_db"].as_f64().unwrap(),
+        report["ssim"].as_f64().unwrap(),
+    );
+    assert!(
+        psnr.is_finite() && psnr > 5.0 && (-1.0..=1.0).contains(&ssim),
+        "held-out PSNR {psnr}, SSIM {ssim}"
+    );
+    assert_eq!(report["step"], 10);
+    assert!(dir.path().join("ae/model.safetensors").is_file());
+}

@@ -7,6 +7,7 @@ mod data;
 mod eval;
 mod tokenizer;
 mod train;
+mod train_autoencoder;
 
 use clap::{Parser, Subcommand};
 use std::ffi::OsString;

@@ -24,6 +24,8 @@ use wmunit_video::Frame;
 pub enum TrainCommand {
     /// Train the UniT tokenizer (cross-reconstruction over vision and action).
     Tokenizer(TokenizerArgs),
+    /// Train the world model's video autoencoder.
+    Autoencoder(crate::train_autoencoder::AutoencoderArgs),
 }
 
 #[derive(Args)]
@@ -67,8 +69,10 @@ const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
-    let TrainCommand::Tokenizer(args) = cmd;
-    train_tokenizer(&args)
+    match cmd {
+        TrainCommand::Tokenizer(args) => train_tokenizer(&args),
+        TrainCommand::Autoencoder(args) => crate::train_autoencoder::run(args),
+    }
 }
 
 struct Source {

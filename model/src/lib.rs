@@ -1,4 +1,5 @@
-//! burn modules of WM-UniT: shared blocks (`nn`), the UniT tokenizer (`unit`).
+//! burn modules of WM-UniT: shared blocks (`nn`), the UniT tokenizer (`unit`), the world model (`wm`).
 
 pub mod nn;
 pub mod unit;
+pub mod wm;
