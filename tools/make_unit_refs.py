@@ -13,7 +13,7 @@ f1fac18), imported unmodified from ``--unit-repo``; this script only patches fro
 
 Run from the repository root (torch 2.5.1 CPU, transformers 4.51.3, safetensors, numpy):
 
-    /work/torchenv/bin/python tools/make_unit_refs.py --unit-repo /path/to/UniT
+    .venv/bin/python tools/make_unit_refs.py --unit-repo /path/to/UniT
 
 Writes
     model/tests/data/unit_tiny/config.json          tiny config, official config.json format
@@ -791,6 +791,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--unit-repo", required=True, type=Path, help="checkout of xpeng-robotics/UniT (f1fac18)")
     ap.add_argument("--max-seeds", type=int, default=200)
+    ap.add_argument("--keys-tsv", type=Path, default=None,
+                    help="optional official state_dict key list (name<TAB>shape) to compare the key structure with")
     args = ap.parse_args()
     unit_repo = args.unit_repo.resolve()
 
@@ -881,8 +883,8 @@ def main():
     nonpersistent = sorted(set(n for n, _ in model_tr.named_buffers()) - set(sd))
     facts["non_persistent_buffers"] = nonpersistent
     # key structure vs. the official (full-size) key list
-    tsv = Path("/work/shared/unit_official_state_dict_keys.tsv")
-    if tsv.is_file():
+    tsv = args.keys_tsv
+    if tsv is not None and tsv.is_file():
         norm = lambda k: re.sub(r"\.\d+\.", ".N.", k)  # noqa: E731
         off = set(norm(l.split("\t")[0]) for l in tsv.read_text().splitlines() if l.strip())
         ours = set(norm(k) for k in sd)
@@ -1024,7 +1026,7 @@ def write_readme(cfg, refs, noise, gap_table, min_gap, facts, info32, info64, se
       "Do not edit by hand; regenerate with")
     w("")
     w("```sh")
-    w("/work/torchenv/bin/python tools/make_unit_refs.py --unit-repo /work/unit_ref   # from the repository root")
+    w(".venv/bin/python tools/make_unit_refs.py --unit-repo /path/to/UniT   # from the repository root; .venv: torch 2.5.1, transformers 4.51.3, safetensors, numpy<2")
     w("```")
     w("")
     w(f"Environment: torch {versions['torch']} (CPU, 1 thread, deterministic algorithms), transformers "
