@@ -114,16 +114,7 @@ fn load_sources(paths: &[PathBuf], registry: &Registry) -> anyhow::Result<Vec<So
             ds.stats.get("action"),
             ds.modality.as_ref(),
         )?;
-        let key = ds
-            .info
-            .video_keys()
-            .next()
-            .map(str::to_owned)
-            .with_context(|| format!("{}: no video feature", path.display()))?;
-        let mut episodes = Vec::with_capacity(ds.len());
-        for m in &ds.episodes {
-            episodes.push(LoadedEpisode::load(&ds, m.episode_index, &key)?);
-        }
+        let episodes = LoadedEpisode::load_all(&ds)?;
         eprintln!(
             "{}: {} ({}), {} episodes",
             path.display(),

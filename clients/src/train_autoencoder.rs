@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -125,16 +125,9 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
     let mut heldout: Vec<LoadedEpisode> = Vec::new();
     for path in &args.data {
         let ds = LeRobotDataset::open(path)?;
-        let key = ds
-            .info
-            .video_keys()
-            .next()
-            .map(str::to_owned)
-            .with_context(|| format!("{}: no video feature", path.display()))?;
         let n = ds.len();
         let hold = (n / 20).max(1).min(n.saturating_sub(1));
-        for (i, m) in ds.episodes.iter().enumerate() {
-            let ep = LoadedEpisode::load(&ds, m.episode_index, &key)?;
+        for (i, ep) in LoadedEpisode::load_all(&ds)?.into_iter().enumerate() {
             if i >= n - hold {
                 heldout.push(ep)
             } else {

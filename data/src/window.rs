@@ -62,6 +62,21 @@ impl LoadedEpisode {
         Ok(LoadedEpisode { episode, frames })
     }
 
+    /// Every episode of `dataset` with the frames of its first camera.
+    pub fn load_all(dataset: &LeRobotDataset) -> Result<Vec<LoadedEpisode>, DataError> {
+        let key = dataset.info.video_keys().next().ok_or_else(|| {
+            DataError::invalid(format!(
+                "{}: the dataset has no video feature",
+                dataset.root.display()
+            ))
+        })?;
+        dataset
+            .episodes
+            .iter()
+            .map(|m| LoadedEpisode::load(dataset, m.episode_index, key))
+            .collect()
+    }
+
     pub fn len(&self) -> usize {
         self.episode.len()
     }
