@@ -1,1 +1,234 @@
-//! Placeholder: this crate is not implemented yet (see the project's open issues).
+//! The WM-UniT gRPC service (`wmunit.v1.WorldModel`, see `proto/wmunit/v1/world_model.proto`),
+//! with the standard health service and server reflection (v1 and v1alpha).
+//!
+//! Layers, from the wire inwards:
+//! - [`service`]: thin tonic handlers;
+//! - [`convert`]: protobuf ↔ domain conversion and every request check (INVALID_ARGUMENT naming the
+//!   field and what was expected, before any work is done);
+//! - [`scheduler`]: the thread that owns the model, batches concurrent rollouts chunk by chunk,
+//!   bounds the queue and drops cancelled or expired rollouts within one chunk;
+//! - [`engine`]: the plain Rust API of a world model the scheduler drives ([`Engine`]),
+//!   implemented for the real model by the CLI's adapter and by [`fake::FakeEngine`] for tests.
+
+pub mod convert;
+pub mod engine;
+pub mod fake;
+pub mod metrics;
+pub mod scheduler;
+pub mod service;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio_stream::wrappers::TcpListenerStream;
+use tracing::{info, warn};
+use wmunit_proto::v1::world_model_server::WorldModelServer;
+
+pub use convert::Limits;
+pub use engine::{Engine, EngineError, EngineInfo, RolloutSpec, RolloutState};
+use metrics::Metrics;
+use scheduler::{Scheduler, SchedulerConfig};
+use service::WorldModelService;
+
+/// Server settings (the `wmunit serve` flags).
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Rollouts advanced together in one forward pass.
+    pub max_batch: usize,
+    /// Rollouts waiting for a batch slot before new ones get RESOURCE_EXHAUSTED.
+    pub max_queue: usize,
+    /// Largest accepted request message in bytes (larger ones get a gRPC error before decoding).
+    pub max_message_bytes: usize,
+    /// Chunks buffered per stream for a client that reads slowly.
+    pub stream_buffer: usize,
+    pub limits: Limits,
+    /// On shutdown, how long in-flight rollouts may run on before they are cancelled.
+    pub shutdown_grace: Duration,
+}
+
+impl Default for ServerConfig {
+    fn default() -> ServerConfig {
+        ServerConfig {
+            max_batch: 8,
+            max_queue: 32,
+            max_message_bytes: 4 << 20,
+            stream_buffer: 4,
+            limits: Limits::default(),
+            shutdown_grace: Duration::from_secs(30),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("cannot start the engine thread: {0}")]
+    Thread(std::io::Error),
+    #[error("server reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("gRPC transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Serves `engine` on `listener` until `shutdown` resolves, then stops taking rollouts, lets the
+/// running ones finish for up to `shutdown_grace`, cancels the rest with UNAVAILABLE, and returns.
+pub async fn serve<E: Engine>(
+    engine: E,
+    config: ServerConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), ServeError> {
+    let info = engine.info();
+    let metrics = Arc::new(Metrics::new());
+    let limits = Limits {
+        max_chunks: config.limits.max_chunks.min(info.max_chunks),
+        ..config.limits.clone()
+    };
+    let scheduler = Scheduler::start(
+        engine,
+        SchedulerConfig {
+            max_batch: config.max_batch,
+            max_queue: config.max_queue,
+            stream_buffer: config.stream_buffer,
+        },
+        metrics.clone(),
+    )
+    .map_err(ServeError::Thread)?;
+    let service = WorldModelService {
+        model_info: convert::model_info(
+            &info,
+            &limits,
+            config.max_batch.max(1),
+            config.max_queue,
+            config.max_message_bytes,
+        ),
+        info: Arc::new(info),
+        limits,
+        scheduler: scheduler.clone(),
+        metrics,
+        stream_buffer: config.stream_buffer,
+        next_id: AtomicU64::new(0),
+    };
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<WorldModelServer<WorldModelService>>()
+        .await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(wmunit_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let server = tonic::transport::Server::builder()
+        .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(
+            WorldModelServer::new(service).max_decoding_message_size(config.max_message_bytes),
+        )
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+            let _ = stop_rx.await;
+        });
+    tokio::pin!(server);
+    tokio::pin!(shutdown);
+    tokio::select! {
+        r = &mut server => {
+            scheduler.cancel_all();
+            join(&scheduler).await;
+            return r.map_err(ServeError::from);
+        }
+        () = &mut shutdown => {}
+    }
+    info!(grace_s = config.shutdown_grace.as_secs_f64(), "shutting down: finishing in-flight rollouts");
+    health_reporter
+        .set_not_serving::<WorldModelServer<WorldModelService>>()
+        .await;
+    scheduler.begin_shutdown();
+    let _ = stop_tx.send(());
+    let result = match tokio::time::timeout(config.shutdown_grace, &mut server).await {
+        Ok(r) => r,
+        Err(_) => {
+            warn!("grace period over: cancelling the remaining rollouts");
+            scheduler.cancel_all();
+            match tokio::time::timeout(Duration::from_secs(5), &mut server).await {
+                Ok(r) => r,
+                Err(_) => {
+                    warn!("clients did not close their streams; dropping the connections");
+                    Ok(())
+                }
+            }
+        }
+    };
+    scheduler.cancel_all();
+    join(&scheduler).await;
+    info!("server stopped");
+    result.map_err(ServeError::from)
+}
+
+async fn join(scheduler: &Scheduler) {
+    let s = scheduler.clone();
+    if tokio::task::spawn_blocking(move || s.join()).await.is_err() {
+        warn!("could not join the engine thread");
+    }
+}
+
+/// A server running on the current tokio runtime (tests, benchmarks, the in-process demo).
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), ServeError>>,
+}
+
+impl RunningServer {
+    /// Binds `addr` (port 0 picks a free port) and serves `engine` in a background task.
+    pub async fn start<E: Engine>(
+        engine: E,
+        config: ServerConfig,
+        addr: SocketAddr,
+    ) -> Result<RunningServer, ServeError> {
+        let listener = TcpListener::bind(addr)
+            .await
+            .map_err(|source| ServeError::Bind { addr, source })?;
+        let addr = listener
+            .local_addr()
+            .map_err(|source| ServeError::Bind { addr, source })?;
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(serve(engine, config, listener, async {
+            let _ = stopped.await;
+        }));
+        Ok(RunningServer {
+            addr,
+            stop: Some(stop),
+            task,
+        })
+    }
+
+    /// `http://ADDR`, for clients.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Shuts down gracefully (as on SIGTERM) and waits for the server to end.
+    pub async fn shutdown(mut self) -> Result<(), ServeError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match (&mut self.task).await {
+            Ok(r) => r,
+            Err(e) => Err(ServeError::Thread(std::io::Error::other(e.to_string()))),
+        }
+    }
+}

@@ -1,0 +1,227 @@
+//! The `wmunit.v1.WorldModel` handlers: validate and convert (`convert.rs`), hand the work to the
+//! scheduler, and stream its chunks back encoded.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tonic::metadata::MetadataMap;
+use tonic::{Request, Response, Status};
+use tracing::{info, warn};
+use wmunit_proto::v1 as pb;
+use wmunit_proto::v1::world_model_server::WorldModel;
+
+use crate::convert::{self, Limits};
+use crate::engine::EngineInfo;
+use crate::metrics::Metrics;
+use crate::scheduler::{ChunkResult, Job, Scheduler, stream_channel};
+
+pub struct WorldModelService {
+    pub(crate) info: Arc<EngineInfo>,
+    pub(crate) limits: Limits,
+    pub(crate) model_info: pb::ModelInfo,
+    pub(crate) scheduler: Scheduler,
+    pub(crate) metrics: Arc<Metrics>,
+    pub(crate) stream_buffer: usize,
+    pub(crate) next_id: AtomicU64,
+}
+
+/// The deadline a client sent in its `grpc-timeout` header, if any.
+pub fn grpc_deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
+    let text = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = text.split_at(text.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let d = match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    now.checked_add(d)
+}
+
+/// The stream of one rollout: encodes each chunk, records latencies, and turns an early end of
+/// the channel into an error (a stream never ends short with OK).
+pub struct RolloutStream {
+    rx: mpsc::Receiver<ChunkResult>,
+    encoding: pb::FrameEncoding,
+    received: Instant,
+    metrics: Arc<Metrics>,
+    sent: usize,
+    total: usize,
+    finished: bool,
+}
+
+impl Stream for RolloutStream {
+    type Item = Result<pb::RolloutChunk, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        if self.finished {
+            return Poll::Ready(None);
+        }
+        match self.rx.poll_recv(cx) {
+            Poll::Pending => Poll::Pending,
+            Poll::Ready(Some(Ok(chunk))) => {
+                let t = Instant::now();
+                let frames = match convert::encode_frames(&chunk.frames, self.encoding) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        self.finished = true;
+                        return Poll::Ready(Some(Err(Status::internal(e))));
+                    }
+                };
+                let encode_ms = t.elapsed().as_secs_f64() * 1e3;
+                let since_request_ms = self.received.elapsed().as_secs_f64() * 1e3;
+                if self.sent == 0 {
+                    self.metrics.first_chunk(since_request_ms);
+                }
+                self.sent += 1;
+                if self.sent == self.total {
+                    self.metrics.rollout_done(since_request_ms);
+                    self.finished = true;
+                }
+                let (width, height) = chunk.frames.first().map_or((0, 0), |f| f.dimensions());
+                Poll::Ready(Some(Ok(pb::RolloutChunk {
+                    index: u32::try_from(chunk.index).unwrap_or(u32::MAX),
+                    chunks_total: u32::try_from(chunk.chunks_total).unwrap_or(u32::MAX),
+                    frames,
+                    encoding: self.encoding as i32,
+                    height,
+                    width,
+                    timing: Some(pb::ChunkTiming {
+                        since_request_ms,
+                        queue_ms: chunk.queue_ms,
+                        compute_ms: chunk.compute_ms,
+                        encode_ms,
+                        batch_size: u32::try_from(chunk.batch_size).unwrap_or(u32::MAX),
+                    }),
+                })))
+            }
+            Poll::Ready(Some(Err(status))) => {
+                self.finished = true;
+                Poll::Ready(Some(Err(status)))
+            }
+            Poll::Ready(None) => {
+                self.finished = true;
+                if self.sent < self.total {
+                    Poll::Ready(Some(Err(Status::internal(format!(
+                        "the rollout ended after {} of {} chunks",
+                        self.sent, self.total
+                    )))))
+                } else {
+                    Poll::Ready(None)
+                }
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl WorldModel for WorldModelService {
+    type RolloutStream = RolloutStream;
+
+    async fn rollout(
+        &self,
+        request: Request<pb::RolloutRequest>,
+    ) -> Result<Response<RolloutStream>, Status> {
+        let received = Instant::now();
+        let deadline = grpc_deadline(request.metadata(), received);
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        self.metrics.received();
+        let req = request.into_inner();
+        let (spec, encoding) = match convert::rollout_spec(&req, &self.info, &self.limits) {
+            Ok(v) => v,
+            Err(e) => {
+                self.metrics.count(&self.metrics.rollouts_invalid);
+                warn!(rollout = id, field = %e.field, expected = %e.expected, "invalid rollout request");
+                return Err(e.into());
+            }
+        };
+        let chunks = spec.chunks;
+        info!(
+            rollout = id,
+            embodiment = %spec.embodiment,
+            chunks,
+            steps = ?spec.steps,
+            seed = spec.seed,
+            deadline_ms = ?deadline.map(|d| d.saturating_duration_since(received).as_millis()),
+            "rollout accepted"
+        );
+        let (tx, rx) = stream_channel(self.stream_buffer);
+        let job = Job {
+            id,
+            spec,
+            received,
+            deadline,
+            tx,
+        };
+        if let Err(e) = self.scheduler.submit(job) {
+            if matches!(e, crate::scheduler::SubmitError::Busy(_)) {
+                self.metrics.count(&self.metrics.rollouts_rejected_busy);
+            }
+            warn!(rollout = id, "rollout refused: {e}");
+            return Err(e.into());
+        }
+        Ok(Response::new(RolloutStream {
+            rx,
+            encoding,
+            received,
+            metrics: self.metrics.clone(),
+            sent: 0,
+            total: chunks,
+            finished: false,
+        }))
+    }
+
+    async fn encode_actions(
+        &self,
+        request: Request<pb::EncodeActionsRequest>,
+    ) -> Result<Response<pb::EncodeActionsResponse>, Status> {
+        self.metrics.count(&self.metrics.encode_actions_requests);
+        let spec = convert::encode_spec(request.get_ref(), &self.info).inspect_err(|e| {
+            warn!(field = %e.field, expected = %e.expected, "invalid encode-actions request");
+        })?;
+        let encoding = self.scheduler.encode(spec).await?;
+        Ok(Response::new(convert::encoding_to_pb(encoding)))
+    }
+
+    async fn get_model_info(
+        &self,
+        _request: Request<pb::GetModelInfoRequest>,
+    ) -> Result<Response<pb::ModelInfo>, Status> {
+        self.metrics.count(&self.metrics.model_info_requests);
+        Ok(Response::new(self.model_info.clone()))
+    }
+
+    async fn get_metrics(
+        &self,
+        _request: Request<pb::GetMetricsRequest>,
+    ) -> Result<Response<pb::ServerMetrics>, Status> {
+        Ok(Response::new(self.metrics.to_pb()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_grpc_timeout() {
+        let now = Instant::now();
+        let mut m = MetadataMap::new();
+        assert_eq!(grpc_deadline(&m, now), None);
+        m.insert("grpc-timeout", "250m".parse().unwrap());
+        assert_eq!(grpc_deadline(&m, now), Some(now + Duration::from_millis(250)));
+        m.insert("grpc-timeout", "3S".parse().unwrap());
+        assert_eq!(grpc_deadline(&m, now), Some(now + Duration::from_secs(3)));
+        m.insert("grpc-timeout", "x".parse().unwrap());
+        assert_eq!(grpc_deadline(&m, now), None);
+    }
+}
