@@ -26,6 +26,8 @@ pub enum TrainCommand {
     Tokenizer(TokenizerArgs),
     /// Train the world model's video autoencoder.
     Autoencoder(crate::train_autoencoder::AutoencoderArgs),
+    /// Train the world model (flow matching over autoencoder latents).
+    Wm(crate::train_wm::WmArgs),
 }
 
 #[derive(Args)]
@@ -72,6 +74,7 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
         TrainCommand::Tokenizer(args) => train_tokenizer(&args),
         TrainCommand::Autoencoder(args) => crate::train_autoencoder::run(args),
+        TrainCommand::Wm(args) => crate::train_wm::run(args),
     }
 }
 

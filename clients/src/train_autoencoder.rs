@@ -3,12 +3,13 @@
 
 use std::path::PathBuf;
 use std::time::Instant;
+pub use wmunit_model::wm::frames::{frames_to_tensor, tensor_to_frames};
 
 use anyhow::bail;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
@@ -51,40 +52,6 @@ pub struct AutoencoderReport {
 }
 
 /// `[N, 3, H, W]` in [-1, 1] from RGB8 frames.
-pub fn frames_to_tensor(frames: &[&Frame], device: &Device) -> Tensor<4> {
-    let (w, h) = frames[0].dimensions();
-    let mut v = Vec::with_capacity(frames.len() * 3 * (w * h) as usize);
-    for f in frames {
-        for c in 0..3 {
-            v.extend(f.pixels().map(|p| f32::from(p.0[c]) / 127.5 - 1.0));
-        }
-    }
-    Tensor::from_data(
-        TensorData::new(v, [frames.len(), 3, h as usize, w as usize]),
-        device,
-    )
-}
-
-pub fn tensor_to_frames(x: Tensor<4>) -> anyhow::Result<Vec<Frame>> {
-    let [n, _, h, w] = x.dims();
-    let v = x
-        .into_data()
-        .try_into_vec_as::<f32>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let plane = h * w;
-    Ok((0..n)
-        .map(|i| {
-            Frame::from_fn(w as u32, h as u32, |x, y| {
-                let at = |c: usize| {
-                    let f = v[i * 3 * plane + c * plane + y as usize * w + x as usize];
-                    ((f + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8
-                };
-                image::Rgb([at(0), at(1), at(2)])
-            })
-        })
-        .collect())
-}
-
 fn evaluate(
     model: &Autoencoder,
     frames: &[&Frame],

@@ -4,8 +4,6 @@
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::gelu;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -122,20 +120,8 @@ impl SelfAttention {
     /// Multi-head self-attention without mask, scale `head_dim^-1/2`; heads concatenated in
     /// order before the output projection.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, s, h] = x.dims();
-        let hd = h / self.heads;
-        let split = |t: Tensor<3>| t.reshape([b, s, self.heads, hd]).swap_dims(1, 2); // (b, heads, s, hd)
-        let q = split(self.query.forward(x.clone()));
-        let k = split(self.key.forward(x.clone()));
-        let v = split(self.value.forward(x));
-        let options = AttentionModuleOptions {
-            scale: None,
-            softcap: None,
-            is_causal: false,
-        };
-        attention(q, k, v, None, None, options)
-            .swap_dims(1, 2)
-            .reshape([b, s, h])
+        let (q, k) = (self.query.forward(x.clone()), self.key.forward(x.clone()));
+        super::attention::multi_head(q, k, self.value.forward(x), self.heads, None)
     }
 }
 

@@ -1,8 +1,23 @@
-//! WM-UniT, the action-conditioned latent video world model. So far: the video autoencoder,
-//! flow matching and the samplers.
+//! WM-UniT, the action-conditioned latent video world model: the video autoencoder, the DiT,
+//! its three condition modes, flow matching, samplers, the checkpoint (`WorldModel`) and
+//! autoregressive rollouts.
 
 pub mod autoencoder;
+pub mod condition;
+pub mod dit;
+pub mod error;
 pub mod flow;
+pub mod frames;
+pub mod pipeline;
+pub mod rollout;
 pub mod sampler;
+pub mod tiny;
+pub mod train;
 
 pub use autoencoder::{Autoencoder, AutoencoderConfig};
+pub use condition::{ChunkBatch, CondMode};
+pub use dit::{Dit, DitCondition, DitConfig};
+pub use error::WmError;
+pub use pipeline::{ActionEncoding, EmbodimentInfo, ModelInfo, WmConfig, WorldModel};
+pub use rollout::{Rollout, RolloutSpec};
+pub use sampler::{Method, SamplerConfig};

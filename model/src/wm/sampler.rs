@@ -66,6 +66,15 @@ pub fn guided<const D: usize>(
     unconditional.clone() + (conditional - unconditional) * weight
 }
 
+/// Guidance with one weight per batch row: `w [B, 1, …, 1]`.
+pub fn guided_rows<const D: usize>(
+    conditional: Tensor<D>,
+    unconditional: Tensor<D>,
+    weights: Tensor<D>,
+) -> Tensor<D> {
+    unconditional.clone() + (conditional - unconditional) * weights
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

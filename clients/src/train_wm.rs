@@ -1,0 +1,534 @@
+//! `wmunit train wm`: flow-matching training of the world model's DiT on LeRobot datasets, over a
+//! trained video autoencoder and (modes `unit`, `action-tokenizer`) a frozen UniT tokenizer.
+//! AdamW with warm-up and cosine decay, gradient clipping, EMA weights (what the checkpoint
+//! holds), checkpoints + resume, and periodic evaluation rollouts scored with PSNR and SSIM.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::module::Module;
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Device, Tensor, TensorData};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use wmunit_data::rng::Rng;
+use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry};
+use wmunit_metrics::psnr::psnr_frame;
+use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
+use wmunit_model::unit::UnitTokenizer;
+use wmunit_model::wm::dit::Dit;
+use wmunit_model::wm::flow::TimeSampling;
+use wmunit_model::wm::frames::frames_to_tensor;
+use wmunit_model::wm::train::{ema_update, flow_matching_loss};
+use wmunit_model::wm::{
+    Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, WmConfig,
+    WorldModel,
+};
+
+#[derive(Args)]
+pub struct WmArgs {
+    /// LeRobot training datasets (repeat); batches draw from each in turn.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Trained video autoencoder (`wmunit train autoencoder`).
+    #[arg(long)]
+    autoencoder: PathBuf,
+    /// UniT tokenizer checkpoint (modes `unit` and `action-tokenizer`).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// `unit` (UniT features, cross-attention), `raw` (raw actions, AdaLN) or `action-tokenizer`.
+    #[arg(long, default_value = "unit")]
+    cond: String,
+    #[arg(long)]
+    out: PathBuf,
+    /// Start from this world-model checkpoint's weights (fine-tuning; same architecture).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    #[arg(long, default_value_t = 6000)]
+    steps: usize,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0.999)]
+    ema: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Actions (and generated frames) per chunk.
+    #[arg(long, default_value_t = 4)]
+    horizon: usize,
+    #[arg(long, default_value_t = 192)]
+    hidden: usize,
+    #[arg(long, default_value_t = 6)]
+    depth: usize,
+    #[arg(long, default_value_t = 6)]
+    heads: usize,
+    #[arg(long, default_value_t = 2)]
+    patch: usize,
+    /// Default sampler steps stored in the checkpoint.
+    #[arg(long, default_value_t = 8)]
+    sampler_steps: usize,
+    #[arg(long, default_value_t = 250)]
+    save_every: usize,
+    #[arg(long, default_value_t = 25)]
+    log_every: usize,
+    /// Held-out datasets scored by evaluation rollouts (repeat).
+    #[arg(long)]
+    eval_data: Vec<PathBuf>,
+    #[arg(long, default_value_t = 1000)]
+    eval_every: usize,
+    #[arg(long, default_value_t = 4)]
+    eval_episodes: usize,
+    #[arg(long, default_value_t = 3)]
+    eval_chunks: usize,
+    /// Continue from `--out`'s last checkpoint (weights, EMA and step; Adam's moments restart).
+    #[arg(long)]
+    resume: bool,
+}
+
+const STATE_FILE: &str = "train_state.json";
+const RAW_FILE: &str = "train_raw.safetensors";
+const EVAL_FILE: &str = "eval.jsonl";
+
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    seed: u64,
+    cond: CondMode,
+    data: Vec<PathBuf>,
+}
+
+/// One dataset with its frames already in latent space.
+pub struct Source {
+    norm: Normalizer,
+    episodes: Vec<LoadedEpisode>,
+    /// Per episode, per frame: `[C·h·w]`.
+    latents: Vec<Vec<Vec<f32>>>,
+}
+
+fn normalizer_for(
+    path: &Path,
+    ds: &LeRobotDataset,
+    registry: &Registry,
+    tokenizer_norms: &[Normalizer],
+) -> anyhow::Result<Normalizer> {
+    let robot = ds.info.robot_type.clone().unwrap_or_default();
+    let e = registry
+        .resolve(&robot)
+        .with_context(|| format!("{}: robot_type `{robot}`", path.display()))?;
+    // The tokenizer was trained with its own normalisers: unit features need exactly those.
+    if let Some(n) = tokenizer_norms.iter().find(|n| n.embodiment == e.name) {
+        return Ok(n.clone());
+    }
+    Ok(Normalizer::from_stats(
+        e,
+        ds.stats.get("observation.state"),
+        ds.stats.get("action"),
+        ds.modality.as_ref(),
+    )?)
+}
+
+fn load_sources(
+    paths: &[PathBuf],
+    autoencoder: &Autoencoder,
+    tokenizer_norms: &[Normalizer],
+    size: Option<(u32, u32)>,
+    device: &Device,
+) -> anyhow::Result<Vec<Source>> {
+    let registry = Registry::builtin();
+    let mut out = Vec::new();
+    for path in paths {
+        let ds = LeRobotDataset::open(path)?;
+        let norm = normalizer_for(path, &ds, &registry, tokenizer_norms)?;
+        let episodes = LoadedEpisode::load_all(&ds)?;
+        let started = Instant::now();
+        let mut latents = Vec::with_capacity(episodes.len());
+        for ep in &episodes {
+            if let (Some(want), Some(f)) = (size, ep.frames.first())
+                && f.dimensions() != want
+            {
+                bail!(
+                    "{}: frames are {:?}, the model uses {want:?}",
+                    path.display(),
+                    f.dimensions()
+                );
+            }
+            let mut per_frame = Vec::with_capacity(ep.frames.len());
+            for chunk in ep.frames.chunks(32) {
+                let refs: Vec<_> = chunk.iter().collect();
+                let z = autoencoder.encode_frames(frames_to_tensor(&refs, device));
+                let v = z
+                    .into_data()
+                    .try_into_vec_as::<f32>()
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                let per = v.len() / chunk.len();
+                per_frame.extend(v.chunks_exact(per).map(<[f32]>::to_vec));
+            }
+            latents.push(per_frame);
+        }
+        eprintln!(
+            "{}: {} ({}), {} episodes encoded in {:.0} s",
+            path.display(),
+            norm.embodiment,
+            norm.embodiment_id,
+            episodes.len(),
+            started.elapsed().as_secs_f64()
+        );
+        out.push(Source {
+            norm,
+            episodes,
+            latents,
+        });
+    }
+    Ok(out)
+}
+
+fn lr_at(step: usize, total: usize, peak: f64) -> f64 {
+    let warmup = (total / 50).clamp(1, 500);
+    if step < warmup {
+        peak * (step + 1) as f64 / warmup as f64
+    } else {
+        let p = (step - warmup) as f64 / (total - warmup).max(1) as f64;
+        peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos()))
+    }
+}
+
+pub fn run(args: WmArgs) -> anyhow::Result<()> {
+    if args.batch == 0 || args.steps == 0 || args.horizon == 0 {
+        bail!("--batch, --steps and --horizon must be positive");
+    }
+    let cond = CondMode::parse(&args.cond).context("--cond")?;
+    let plain = Device::flex();
+    let device = plain.clone().autodiff();
+    let autoencoder = Autoencoder::load(&args.autoencoder, &plain)?;
+    let tokenizer = match (&args.tokenizer, cond.uses_tokenizer()) {
+        (Some(dir), true) => Some(UnitTokenizer::load(dir, &plain)?.0),
+        (None, true) => bail!("--cond {cond} needs --tokenizer"),
+        (_, false) => None,
+    };
+    let tokenizer_norms: Vec<Normalizer> = match &args.tokenizer {
+        Some(dir) if cond.uses_tokenizer() => {
+            let p = dir.join(crate::train::NORMALIZERS_FILE);
+            serde_json::from_str(
+                &std::fs::read_to_string(&p)
+                    .with_context(|| format!("cannot read {}", p.display()))?,
+            )
+            .with_context(|| format!("{}", p.display()))?
+        }
+        _ => Vec::new(),
+    };
+
+    let sources = load_sources(&args.data, &autoencoder, &tokenizer_norms, None, &plain)?;
+    let first = sources
+        .first()
+        .and_then(|s| s.episodes.first())
+        .and_then(|e| e.frames.first())
+        .context("the training data has no frames")?;
+    let (w, h) = first.dimensions();
+    let config = match &args.init {
+        Some(dir) => WorldModel::load(dir, &plain)?.config,
+        None => {
+            let (context_dim, frame_cond_dim) =
+                cond.dit_widths(tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim));
+            WmConfig {
+                cond,
+                dit: DitConfig {
+                    latent_channels: autoencoder.config.latent_channels,
+                    patch: args.patch,
+                    hidden: args.hidden,
+                    depth: args.depth,
+                    heads: args.heads,
+                    mlp_ratio: 4,
+                    context_dim,
+                    frame_cond_dim,
+                    rope_theta: 10_000.0,
+                },
+                height: h as usize,
+                width: w as usize,
+                fps: 10.0,
+                horizon: args.horizon,
+                sampler: SamplerConfig {
+                    method: Method::Euler,
+                    steps: args.sampler_steps,
+                    shift: 3.0,
+                },
+                guidance: 1.0,
+                train_times: TimeSampling::LogitNormal {
+                    mean: 0.0,
+                    std: 1.0,
+                    shift: 3.0,
+                },
+                cond_dropout: 0.1,
+                default_chunks: 10,
+                max_chunks: 64,
+            }
+        }
+    };
+    if config.cond != cond {
+        bail!(
+            "--init {} is a `{}` model, --cond is `{cond}`",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            config.cond
+        );
+    }
+    if config.horizon != args.horizon {
+        bail!(
+            "--init has chunks of {}, --horizon is {}",
+            config.horizon,
+            args.horizon
+        );
+    }
+    let mut norms: Vec<Normalizer> = Vec::new();
+    for s in &sources {
+        if !norms.iter().any(|n| n.embodiment == s.norm.embodiment) {
+            norms.push(s.norm.clone());
+        }
+    }
+    // The model that saving and evaluation assemble; validated once up front.
+    let assemble = |dit: Dit| {
+        WorldModel::new(
+            config.clone(),
+            dit,
+            autoencoder.clone(),
+            tokenizer.clone(),
+            norms.clone(),
+            &plain,
+        )
+    };
+    let mut step = 0usize;
+    let mut model: Dit = config.dit.init(&device);
+    let mut ema: Dit = config.dit.init(&plain);
+    if args.resume && args.out.join(STATE_FILE).is_file() {
+        let state: TrainState =
+            serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
+        if state.cond != cond {
+            bail!(
+                "{} was trained with --cond {}",
+                args.out.display(),
+                state.cond
+            );
+        }
+        model
+            .load_from(&mut SafetensorsStore::from_file(args.out.join(RAW_FILE)))
+            .map_err(|e| anyhow::anyhow!("{}: {e}", args.out.join(RAW_FILE).display()))?;
+        ema = WorldModel::load(&args.out, &plain)?.dit;
+        step = state.step;
+        eprintln!("resuming {} at step {step}", args.out.display());
+    } else if let Some(dir) = &args.init {
+        let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
+        model
+            .load_from(&mut SafetensorsStore::from_file(&path))
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        ema = WorldModel::load(dir, &plain)?.dit;
+        eprintln!("fine-tuning from {}", dir.display());
+    } else {
+        ema = ema_update(ema, &model.valid(), 0.0);
+    }
+    assemble(ema.clone())?;
+    let params = model.num_params();
+    eprintln!(
+        "world model: mode {cond}, {params} DiT parameters, {}x{} frames, chunks of {}",
+        config.width, config.height, config.horizon
+    );
+    std::fs::create_dir_all(&args.out)?;
+
+    let eval_sources = load_sources(
+        &args.eval_data,
+        &autoencoder,
+        &tokenizer_norms,
+        Some((w, h)),
+        &plain,
+    )?;
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(0.99)
+        .with_weight_decay(1e-4)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
+        .init();
+    let (c, lh, lw) = {
+        let f = autoencoder.config.spatial_factor();
+        (
+            autoencoder.config.latent_channels,
+            h as usize / f,
+            w as usize / f,
+        )
+    };
+    let per = c * lh * lw;
+    let hz = config.horizon;
+    let started = Instant::now();
+    let first_step = step;
+    let mut loss_sum = 0.0;
+    let mut loss_n = 0usize;
+    while step < args.steps {
+        let mut rng = Rng::derive(args.seed, "wm-batch", step as u64);
+        let b = args.batch;
+        let mut latents = Vec::with_capacity(b * (hz + 1) * per);
+        let mut chunks = ChunkBatch::new(hz);
+        for i in 0..b {
+            let s = &sources[(step * b + i) % sources.len()];
+            let e = rng.below(s.episodes.len());
+            let ep = &s.episodes[e];
+            if ep.len() <= hz {
+                continue;
+            }
+            let t = rng.below(ep.len() - hz);
+            for f in t..=t + hz {
+                latents.extend_from_slice(&s.latents[e][f]);
+            }
+            let (actions, _) = ep.actions(&s.norm, t, hz)?;
+            chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
+        }
+        let n = chunks.len();
+        if n == 0 {
+            bail!("no episode is longer than the horizon {hz}");
+        }
+        let keep: Vec<bool> = (0..n).map(|_| !rng.chance(config.cond_dropout)).collect();
+        let tau = config.train_times.sample_batch(&mut rng, n);
+        let noise: Vec<f32> = (0..n * hz * per).map(|_| rng.normal() as f32).collect();
+        let cond_in = config
+            .cond
+            .condition(tokenizer.as_ref(), &chunks, &keep, &device)?;
+        let latents =
+            Tensor::<5>::from_data(TensorData::new(latents, [n, hz + 1, c, lh, lw]), &device);
+        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, hz, c, lh, lw]), &device);
+        let loss = flow_matching_loss(&model, latents, &cond_in, &tau, noise);
+        loss_sum += f64::from(loss.clone().into_scalar::<f32>());
+        loss_n += 1;
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
+        ema = ema_update(
+            ema,
+            &model.valid(),
+            args.ema.min(1.0 - 1.0 / (step + 2) as f64),
+        );
+        step += 1;
+        if step % args.log_every == 0 || step == args.steps {
+            let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64();
+            eprintln!(
+                "step {step}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s ({:.1} samples/s)",
+                args.steps,
+                loss_sum / loss_n as f64,
+                lr_at(step, args.steps, args.lr),
+                rate,
+                rate * b as f64
+            );
+            loss_sum = 0.0;
+            loss_n = 0;
+        }
+        if step % args.save_every == 0 || step == args.steps {
+            save(&args, &assemble(ema.clone())?, &model, step, cond)?;
+        }
+        if !eval_sources.is_empty() && (step % args.eval_every == 0 || step == args.steps) {
+            let wm = assemble(ema.clone())?;
+            let report = evaluate(
+                &wm,
+                &eval_sources,
+                args.eval_episodes,
+                args.eval_chunks,
+                step,
+            )?;
+            eprintln!("  eval: {}", serde_json::to_string(&report)?);
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(args.out.join(EVAL_FILE))?;
+            writeln!(f, "{}", serde_json::to_string(&report)?)?;
+        }
+    }
+    println!("trained {} to step {step}", args.out.display());
+    Ok(())
+}
+
+fn save(
+    args: &WmArgs,
+    wm: &WorldModel,
+    raw: &Dit,
+    step: usize,
+    cond: CondMode,
+) -> anyhow::Result<()> {
+    wm.save(&args.out)?;
+    let tmp = args.out.join(".train_raw.partial");
+    raw.valid()
+        .save_into(&mut SafetensorsStore::from_file(&tmp))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, args.out.join(RAW_FILE))?;
+    let state = TrainState {
+        step,
+        seed: args.seed,
+        cond,
+        data: args.data.clone(),
+    };
+    crate::write_atomic(
+        &args.out.join(STATE_FILE),
+        serde_json::to_string_pretty(&state)?.as_bytes(),
+    )
+}
+
+#[derive(Debug, Serialize)]
+pub struct EvalReport {
+    pub step: usize,
+    pub rollouts: usize,
+    pub frames: usize,
+    pub psnr_db: f64,
+    pub ssim: f64,
+    pub seconds: f64,
+}
+
+/// Rollouts of the first `episodes` episodes of each held-out source (up to `chunks` chunks,
+/// ground-truth state at each chunk), scored against the recorded frames.
+pub fn evaluate(
+    wm: &WorldModel,
+    sources: &[Source],
+    episodes: usize,
+    chunks: usize,
+    step: usize,
+) -> anyhow::Result<EvalReport> {
+    let started = Instant::now();
+    let hz = wm.config.horizon;
+    let mut specs = Vec::new();
+    let mut truth = Vec::new();
+    for s in sources {
+        for ep in s.episodes.iter().take(episodes) {
+            let rc = ep.rollout_chunks(&s.norm, hz, chunks)?;
+            if rc.is_empty() {
+                continue;
+            }
+            specs.push(RolloutSpec {
+                observation: rc[0].frames[0].clone(),
+                embodiment: s.norm.embodiment.clone(),
+                state: rc.iter().flat_map(|c| c.raw_state.clone()).collect(),
+                actions: rc.iter().flat_map(|c| c.raw_actions.clone()).collect(),
+                chunks: rc.len(),
+                steps: None,
+                guidance: None,
+                seed: 0,
+            });
+            truth.push(
+                rc.iter()
+                    .flat_map(|c| c.frames[1..].to_vec())
+                    .collect::<Vec<_>>(),
+            );
+        }
+    }
+    let videos = wm.rollout(specs, |_, _, _| {})?;
+    let (mut psnr, mut ssim, mut n) = (0.0, 0.0, 0usize);
+    for (gen_frames, gt) in videos.iter().zip(&truth) {
+        for (a, b) in gen_frames.iter().zip(gt) {
+            psnr += psnr_frame(a, b).min(100.0);
+            ssim += ssim_frame(a, b, SsimVariant::Gaussian)?;
+            n += 1;
+        }
+    }
+    Ok(EvalReport {
+        step,
+        rollouts: videos.len(),
+        frames: n,
+        psnr_db: psnr / n.max(1) as f64,
+        ssim: ssim / n.max(1) as f64,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,181 @@
+//! The three ways the DiT sees an action chunk, chosen by the checkpoint's `cond`:
+//!
+//! - `unit`: UniT's action-branch `before_quant` features `[Q, D]`, attended to by cross-attention
+//!   (WM-UniT);
+//! - `raw`: the padded action of each frame with the chunk's state, through an MLP added to the
+//!   frame's time embedding (Cosmos' action conditioning; the paper's Raw Action baseline);
+//! - `action-tokenizer`: like `unit`, from a tokenizer trained without visual anchoring (WM-Action).
+//!
+//! Classifier-free guidance drops the condition by zeroing its input (`keep[i] = false`).
+
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use wmunit_data::UNIFIED_DIM;
+
+use super::dit::DitCondition;
+use super::error::WmError;
+use crate::unit::UnitTokenizer;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CondMode {
+    Unit,
+    Raw,
+    ActionTokenizer,
+}
+
+impl CondMode {
+    pub const ALL: [CondMode; 3] = [CondMode::Unit, CondMode::Raw, CondMode::ActionTokenizer];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            CondMode::Unit => "unit",
+            CondMode::Raw => "raw",
+            CondMode::ActionTokenizer => "action-tokenizer",
+        }
+    }
+
+    pub fn parse(name: &str) -> Result<CondMode, WmError> {
+        CondMode::ALL
+            .into_iter()
+            .find(|m| m.name() == name)
+            .ok_or_else(|| {
+                WmError::invalid(
+                    "cond",
+                    format!("one of unit, raw, action-tokenizer, got `{name}`"),
+                )
+            })
+    }
+
+    pub fn uses_tokenizer(self) -> bool {
+        self != CondMode::Raw
+    }
+
+    /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's width.
+    pub fn dit_widths(self, tokenizer_dim: usize) -> (usize, usize) {
+        match self {
+            CondMode::Raw => (0, 2 * UNIFIED_DIM),
+            _ => (tokenizer_dim, 0),
+        }
+    }
+
+    /// The DiT condition for a batch of chunks generating `frames = horizon + 1` latent frames.
+    pub fn condition(
+        self,
+        tokenizer: Option<&UnitTokenizer>,
+        chunks: &ChunkBatch,
+        keep: &[bool],
+        device: &Device,
+    ) -> Result<DitCondition, WmError> {
+        let b = chunks.len();
+        let (h, u) = (chunks.horizon, UNIFIED_DIM);
+        if keep.len() != b {
+            return Err(WmError::Internal(format!(
+                "{} keep flags for {b} chunks",
+                keep.len()
+            )));
+        }
+        let mask = |row: usize| if keep[row] { 1.0 } else { 0.0 };
+        match self {
+            CondMode::Raw => {
+                // Frame 0 (the clean conditioning frame) gets no action; frame j gets a_{j−1}.
+                let mut v = Vec::with_capacity(b * (h + 1) * 2 * u);
+                for row in 0..b {
+                    let state = &chunks.state[row * u..(row + 1) * u];
+                    for j in 0..=h {
+                        if j == 0 {
+                            v.extend(std::iter::repeat_n(0.0, u));
+                        } else {
+                            let a = &chunks.actions[(row * h + j - 1) * u..(row * h + j) * u];
+                            v.extend(a.iter().map(|x| x * mask(row)));
+                        }
+                        v.extend(state.iter().map(|x| x * mask(row)));
+                    }
+                }
+                let per_frame = Tensor::from_data(TensorData::new(v, [b, h + 1, 2 * u]), device);
+                Ok(DitCondition {
+                    context: None,
+                    per_frame: Some(per_frame),
+                })
+            }
+            _ => {
+                let tok = tokenizer.ok_or_else(|| {
+                    WmError::checkpoint(format!("mode `{}` needs a tokenizer", self.name()))
+                })?;
+                let tdev = tok.pos_embed.val().device();
+                // The tokenizer reads windows of its own horizon: a shorter chunk is held at its
+                // last action, as the data loader clamps windows at an episode's end.
+                let th = tok.config.action_horizon;
+                let mut a = Vec::with_capacity(b * th * u);
+                for row in 0..b {
+                    for i in 0..th {
+                        let r = row * h + i.min(h - 1);
+                        a.extend_from_slice(&chunks.actions[r * u..(r + 1) * u]);
+                    }
+                }
+                let actions = Tensor::from_data(TensorData::new(a, [b, th, u]), &tdev);
+                let state =
+                    Tensor::from_data(TensorData::new(chunks.state.clone(), [b, 1, u]), &tdev);
+                let ids: Vec<i64> = chunks
+                    .embodiment_ids
+                    .iter()
+                    .map(|&i| i64::from(i))
+                    .collect();
+                let ids = Tensor::<1, Int>::from_ints(ids.as_slice(), &tdev);
+                let features = tok
+                    .encode_actions(actions, state, ids)
+                    .map_err(|e| WmError::Internal(e.to_string()))?;
+                let keep: Vec<f32> = (0..b).map(mask).collect();
+                let keep = Tensor::<3>::from_data(TensorData::new(keep, [b, 1, 1]), &tdev);
+                let context = Tensor::from_data((features * keep).into_data(), device);
+                Ok(DitCondition {
+                    context: Some(context),
+                    per_frame: None,
+                })
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for CondMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Action chunks in the unified layout: normalised, padded to `UNIFIED_DIM`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ChunkBatch {
+    /// `[B, horizon, UNIFIED_DIM]`
+    pub actions: Vec<f32>,
+    /// `[B, UNIFIED_DIM]`
+    pub state: Vec<f32>,
+    pub embodiment_ids: Vec<u32>,
+    pub horizon: usize,
+}
+
+impl ChunkBatch {
+    pub fn new(horizon: usize) -> ChunkBatch {
+        ChunkBatch {
+            horizon,
+            ..ChunkBatch::default()
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.embodiment_ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.embodiment_ids.is_empty()
+    }
+
+    /// Appends one chunk: `actions [horizon, UNIFIED_DIM]`, `state [UNIFIED_DIM]`.
+    pub fn push(&mut self, actions: &[f32], state: &[f32], embodiment_id: u32) {
+        debug_assert_eq!(actions.len(), self.horizon * UNIFIED_DIM);
+        debug_assert_eq!(state.len(), UNIFIED_DIM);
+        self.actions.extend_from_slice(actions);
+        self.state.extend_from_slice(state);
+        self.embodiment_ids.push(embodiment_id);
+    }
+}

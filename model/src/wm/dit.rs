@@ -1,0 +1,359 @@
+//! The latent video diffusion transformer. Latents `[B, T, C, h, w]` are cut into `p×p` patches,
+//! one token per (frame, patch), with 3-D rotary positions over (t, y, x). Each block is
+//!
+//! ```text
+//! x += g₁ · SelfAttn(modulate(LN(x), β₁, γ₁))       (AdaLN-Zero, per frame)
+//! x += CrossAttn(LN(x), MLP(condition tokens))       (modes with condition tokens)
+//! x += g₂ · MLP(modulate(LN(x), β₂, γ₂))
+//! ```
+//!
+//! where `(β, γ, g)` come from the frame's embedding `e_t = MLP(sin(τ_t)) [+ MLP(raw_t)]`.
+//! Times are per frame, so the clean conditioning frame carries τ = 1 while the others carry the
+//! sample's noise level. The modulation and output layers start at zero (AdaLN-Zero): an
+//! untrained model predicts zero velocity.
+
+use burn::module::Module;
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::{gelu, silu};
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{Attention, Rope};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DitConfig {
+    pub latent_channels: usize,
+    /// Spatial patch size (tokens per frame: `(h/p)·(w/p)`).
+    pub patch: usize,
+    pub hidden: usize,
+    pub depth: usize,
+    pub heads: usize,
+    #[serde(default = "four")]
+    pub mlp_ratio: usize,
+    /// Width of the cross-attention condition tokens; 0 = no cross-attention.
+    pub context_dim: usize,
+    /// Width of the per-frame condition vectors added to the time embedding; 0 = none.
+    pub frame_cond_dim: usize,
+    #[serde(default = "theta")]
+    pub rope_theta: f64,
+}
+
+fn four() -> usize {
+    4
+}
+fn theta() -> f64 {
+    10_000.0
+}
+
+/// Width of the sinusoidal time features.
+const TIME_FEATURES: usize = 256;
+
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    fn new(i: usize, h: usize, o: usize, device: &Device) -> Mlp {
+        Mlp {
+            fc1: LinearConfig::new(i, h).init(device),
+            fc2: LinearConfig::new(h, o).init(device),
+        }
+    }
+    fn gelu(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc2.forward(gelu(self.fc1.forward(x)))
+    }
+    fn silu(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc2.forward(silu(self.fc1.forward(x)))
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct DitBlock {
+    pub norm1: LayerNorm,
+    pub attn: Attention,
+    pub norm_cross: Option<LayerNorm>,
+    pub cross: Option<Attention>,
+    pub norm2: LayerNorm,
+    pub mlp: Mlp,
+    /// `e_t → (β₁, γ₁, g₁, β₂, γ₂, g₂)`, zero-initialised.
+    pub modulation: Linear,
+}
+
+#[derive(Module, Debug)]
+pub struct Dit {
+    pub patch_in: Linear,
+    pub time_embed: Mlp,
+    pub frame_embed: Option<Mlp>,
+    pub context_embed: Option<Mlp>,
+    pub blocks: Vec<DitBlock>,
+    pub norm_out: LayerNorm,
+    pub modulation_out: Linear,
+    pub patch_out: Linear,
+    #[module(skip)]
+    pub config: DitConfig,
+}
+
+/// What the network is conditioned on besides the noisy latents and the times.
+#[derive(Debug, Clone, Default)]
+pub struct DitCondition {
+    /// `[B, N, context_dim]`, attended to by every block.
+    pub context: Option<Tensor<3>>,
+    /// `[B, T, frame_cond_dim]`, added to each frame's time embedding.
+    pub per_frame: Option<Tensor<3>>,
+}
+
+fn zero_linear(i: usize, o: usize, device: &Device) -> Linear {
+    LinearConfig::new(i, o)
+        .with_initializer(Initializer::Zeros)
+        .init(device)
+}
+
+fn norm(d: usize, device: &Device) -> LayerNorm {
+    LayerNormConfig::new(d).with_epsilon(1e-6).init(device)
+}
+
+impl DitConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.patch == 0 || self.hidden == 0 || self.depth == 0 || self.heads == 0 {
+            return Err("patch, hidden, depth and heads must be positive".into());
+        }
+        if !self.hidden.is_multiple_of(self.heads) || !(self.hidden / self.heads).is_multiple_of(2)
+        {
+            return Err(format!(
+                "hidden {} must split into {} heads of even width",
+                self.hidden, self.heads
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn patch_dim(&self) -> usize {
+        self.latent_channels * self.patch * self.patch
+    }
+
+    pub fn init(&self, device: &Device) -> Dit {
+        let d = self.hidden;
+        let block = || DitBlock {
+            norm1: norm(d, device),
+            attn: Attention::init(d, d, self.heads, device),
+            norm_cross: (self.context_dim > 0).then(|| norm(d, device)),
+            cross: (self.context_dim > 0).then(|| Attention::init(d, d, self.heads, device)),
+            norm2: norm(d, device),
+            mlp: Mlp::new(d, d * self.mlp_ratio, d, device),
+            modulation: zero_linear(d, 6 * d, device),
+        };
+        Dit {
+            patch_in: LinearConfig::new(self.patch_dim(), d).init(device),
+            time_embed: Mlp::new(TIME_FEATURES, d, d, device),
+            frame_embed: (self.frame_cond_dim > 0)
+                .then(|| Mlp::new(self.frame_cond_dim, d, d, device)),
+            context_embed: (self.context_dim > 0).then(|| Mlp::new(self.context_dim, d, d, device)),
+            blocks: (0..self.depth).map(|_| block()).collect(),
+            norm_out: norm(d, device),
+            modulation_out: zero_linear(d, 2 * d, device),
+            patch_out: zero_linear(d, self.patch_dim(), device),
+            config: self.clone(),
+        }
+    }
+
+    /// Multiply-accumulates of one forward pass in the linear layers and attention products
+    /// (the DiT's matmuls), for `b` samples of `t` frames of `h×w` latents with `n` condition tokens.
+    pub fn forward_macs(&self, b: usize, t: usize, h: usize, w: usize, n: usize) -> u64 {
+        let d = self.hidden as u64;
+        let s = (t * (h / self.patch) * (w / self.patch)) as u64;
+        let (n, t) = (n as u64, t as u64);
+        let r = self.mlp_ratio as u64;
+        let mut per_block = s * (4 * d * d + 2 * r * d * d) + 2 * s * s * d + t * 6 * d * d;
+        if self.context_dim > 0 {
+            per_block += s * 2 * d * d + 2 * n * d * d + 2 * s * n * d;
+        }
+        let io = s * 2 * self.patch_dim() as u64 * d
+            + t * (TIME_FEATURES as u64 * d + 3 * d * d)
+            + n * (self.context_dim as u64 * d + d * d);
+        b as u64 * (self.depth as u64 * per_block + io)
+    }
+}
+
+/// `[N]` times → `[N, 256]` sinusoidal features of `1000·τ` (cos half, then sin half).
+fn time_features(tau: Tensor<1>) -> Tensor<2> {
+    let half = TIME_FEATURES / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(10_000f64.ln()) * i as f64 / half as f64).exp() as f32)
+        .collect();
+    let freqs = Tensor::<2>::from_data(TensorData::new(freqs, [1, half]), &tau.device());
+    let args = tau.unsqueeze_dim::<2>(1) * 1000.0 * freqs;
+    Tensor::cat(vec![args.clone().cos(), args.sin()], 1)
+}
+
+/// `x [B, T·hw, D]` modulated per frame: `x·(1 + γ) + β` with `β, γ [B, T, D]`.
+fn modulate(x: Tensor<3>, shift: Tensor<3>, scale: Tensor<3>) -> Tensor<3> {
+    let [b, s, d] = x.dims();
+    let t = shift.dims()[1];
+    let x = x.reshape([b, t, s / t, d]);
+    let y = x * (scale.unsqueeze_dim::<4>(2) + 1.0) + shift.unsqueeze_dim::<4>(2);
+    y.reshape([b, s, d])
+}
+
+/// `x [B, T·hw, D]` times a per-frame gate `[B, T, D]`.
+fn gate(x: Tensor<3>, g: Tensor<3>) -> Tensor<3> {
+    let [b, s, d] = x.dims();
+    let t = g.dims()[1];
+    (x.reshape([b, t, s / t, d]) * g.unsqueeze_dim::<4>(2)).reshape([b, s, d])
+}
+
+/// `[B, T, C, h, w]` → `[B, T·(h/p)·(w/p), C·p·p]`, tokens in (t, y, x) order.
+pub fn patchify(x: Tensor<5>, p: usize) -> Tensor<3> {
+    let [b, t, c, h, w] = x.dims();
+    let (hp, wp) = (h / p, w / p);
+    x.reshape([b, t, c, hp, p, wp, p])
+        .permute([0, 1, 3, 5, 2, 4, 6])
+        .reshape([b, t * hp * wp, c * p * p])
+}
+
+/// The inverse of [`patchify`].
+pub fn unpatchify(x: Tensor<3>, p: usize, t: usize, c: usize, h: usize, w: usize) -> Tensor<5> {
+    let b = x.dims()[0];
+    let (hp, wp) = (h / p, w / p);
+    x.reshape([b, t, hp, wp, c, p, p])
+        .permute([0, 1, 4, 2, 5, 3, 6])
+        .reshape([b, t, c, h, w])
+}
+
+impl DitBlock {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        e: Tensor<3>,
+        context: Option<Tensor<3>>,
+        rope: &Rope,
+    ) -> Tensor<3> {
+        let m = self.modulation.forward(e).chunk(6, 2);
+        let [sh1, sc1, g1, sh2, sc2, g2]: [Tensor<3>; 6] = m
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("chunk(6) of a 6·d axis"));
+        let a = self.attn.forward(
+            modulate(self.norm1.forward(x.clone()), sh1, sc1),
+            None,
+            Some(rope),
+        );
+        let mut x = x + gate(a, g1);
+        if let (Some(n), Some(cross), Some(c)) = (&self.norm_cross, &self.cross, context) {
+            x = x.clone() + cross.forward(n.forward(x), Some(c), None);
+        }
+        let h = self
+            .mlp
+            .gelu(modulate(self.norm2.forward(x.clone()), sh2, sc2));
+        x + gate(h, g2)
+    }
+}
+
+impl Dit {
+    /// The velocity `v(x, τ)` for latents `x [B, T, C, h, w]` with per-frame times `tau [B, T]`.
+    pub fn forward(&self, x: Tensor<5>, tau: Tensor<2>, cond: &DitCondition) -> Tensor<5> {
+        let cfg = &self.config;
+        let [b, t, c, h, w] = x.dims();
+        let p = cfg.patch;
+        let d = cfg.hidden;
+        let mut tokens = self.patch_in.forward(patchify(x, p));
+
+        let mut e = self
+            .time_embed
+            .silu(time_features(tau.reshape([b * t])).reshape([b, t, TIME_FEATURES]));
+        if let (Some(mlp), Some(f)) = (&self.frame_embed, &cond.per_frame) {
+            e = e + mlp.silu(f.clone());
+        }
+        let e = silu(e);
+        let context = match (&self.context_embed, &cond.context) {
+            (Some(mlp), Some(c)) => Some(mlp.silu(c.clone())),
+            _ => None,
+        };
+        let rope = Rope::grid(
+            [t, h / p, w / p],
+            d / cfg.heads,
+            cfg.rope_theta,
+            &tokens.device(),
+        );
+        for block in &self.blocks {
+            tokens = block.forward(tokens, e.clone(), context.clone(), &rope);
+        }
+        let [shift, scale]: [Tensor<3>; 2] = self
+            .modulation_out
+            .forward(e)
+            .chunk(2, 2)
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("chunk(2) of a 2·d axis"));
+        let out = self
+            .patch_out
+            .forward(modulate(self.norm_out.forward(tokens), shift, scale));
+        unpatchify(out, p, t, c, h, w)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn tiny(context_dim: usize, frame_cond_dim: usize) -> DitConfig {
+        DitConfig {
+            latent_channels: 4,
+            patch: 2,
+            hidden: 24,
+            depth: 2,
+            heads: 2,
+            mlp_ratio: 2,
+            context_dim,
+            frame_cond_dim,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    #[test]
+    fn patchify_round_trips() {
+        let device = Device::flex();
+        let x = Tensor::<5>::random([2, 3, 4, 4, 6], Distribution::Normal(0.0, 1.0), &device);
+        let tokens = patchify(x.clone(), 2);
+        assert_eq!(tokens.dims(), [2, 18, 16]);
+        let back = unpatchify(tokens, 2, 3, 4, 4, 6);
+        assert_eq!(back.into_data(), x.into_data());
+    }
+
+    #[test]
+    fn zero_init_predicts_zero_and_condition_reaches_the_output() {
+        let device = Device::flex();
+        let x = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let tau = Tensor::<2>::from_floats([[1.0, 0.3, 0.3], [1.0, 0.8, 0.8]], &device);
+        for (cdim, fdim) in [(6, 0), (0, 5)] {
+            let mut dit = tiny(cdim, fdim).init(&device);
+            let cond = |scale: f32| DitCondition {
+                context: (cdim > 0).then(|| Tensor::<3>::ones([2, 3, cdim], &device) * scale),
+                per_frame: (fdim > 0).then(|| Tensor::<3>::ones([2, 3, fdim], &device) * scale),
+            };
+            let v = dit.forward(x.clone(), tau.clone(), &cond(1.0));
+            assert_eq!(v.dims(), [2, 3, 4, 4, 4]);
+            assert_eq!(v.abs().max().into_scalar::<f32>(), 0.0);
+            // With the zero layers re-drawn, the output depends on the condition.
+            dit.patch_out = LinearConfig::new(24, 16).init(&device);
+            dit.modulation_out = LinearConfig::new(24, 48).init(&device);
+            for b in &mut dit.blocks {
+                b.modulation = LinearConfig::new(24, 144).init(&device);
+            }
+            let a = dit.forward(x.clone(), tau.clone(), &cond(1.0));
+            let z = dit.forward(x.clone(), tau.clone(), &cond(0.0));
+            let diff = (a - z).abs().max().into_scalar::<f32>();
+            assert!(diff > 1e-4, "context {cdim} frame {fdim}: {diff}");
+        }
+    }
+
+    #[test]
+    fn macs_grow_with_tokens() {
+        let c = tiny(6, 0);
+        assert!(c.forward_macs(1, 17, 8, 8, 8) > 2 * c.forward_macs(1, 8, 8, 8, 8));
+        assert_eq!(
+            c.forward_macs(2, 3, 4, 4, 8),
+            2 * c.forward_macs(1, 3, 4, 4, 8)
+        );
+    }
+}

@@ -1,0 +1,458 @@
+//! The world model as a whole: a checkpoint directory holding the DiT, the video autoencoder, the
+//! UniT tokenizer (for the modes that use one) and the per-embodiment normalisers, and what the
+//! service and the CLI ask of it (model info, action encoding). Rollouts are in `rollout.rs`.
+//!
+//! Checkpoint layout:
+//!
+//! ```text
+//! config.json          WmConfig
+//! model.safetensors    the DiT
+//! normalizers.json     one Normalizer per served embodiment
+//! autoencoder/         config.json + model.safetensors
+//! tokenizer/           UniT checkpoint (modes unit and action-tokenizer)
+//! ```
+
+use std::path::Path;
+
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use wmunit_data::unified::{pad_actions, pad_state};
+use wmunit_data::{Normalizer, Registry, UNIFIED_DIM};
+
+use super::autoencoder::Autoencoder;
+use super::condition::CondMode;
+use super::dit::{Dit, DitConfig};
+use super::error::WmError;
+use super::flow::TimeSampling;
+use super::sampler::SamplerConfig;
+use crate::unit::{Presence, TokenizerInput, UnitTokenizer};
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const NORMALIZERS_FILE: &str = "normalizers.json";
+pub const AUTOENCODER_DIR: &str = "autoencoder";
+pub const TOKENIZER_DIR: &str = "tokenizer";
+
+/// The checkpoint's `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WmConfig {
+    pub cond: CondMode,
+    pub dit: DitConfig,
+    /// Frame size the model generates (observations must have it).
+    pub height: usize,
+    pub width: usize,
+    pub fps: f64,
+    /// Actions per chunk; each chunk generates as many frames.
+    pub horizon: usize,
+    /// The default sampler (requests may change the number of steps).
+    pub sampler: SamplerConfig,
+    /// Default classifier-free guidance weight (1 = conditional field only).
+    #[serde(default = "one")]
+    pub guidance: f64,
+    /// Training times τ.
+    pub train_times: TimeSampling,
+    /// Probability of dropping the condition in training (for guidance).
+    #[serde(default = "dropout")]
+    pub cond_dropout: f64,
+    #[serde(default = "ten")]
+    pub default_chunks: usize,
+    #[serde(default = "max_chunks")]
+    pub max_chunks: usize,
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn dropout() -> f64 {
+    0.1
+}
+fn ten() -> usize {
+    10
+}
+fn max_chunks() -> usize {
+    64
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EmbodimentInfo {
+    pub name: String,
+    pub id: u32,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub state_names: Vec<String>,
+    pub action_names: Vec<String>,
+}
+
+/// What a client needs to know to call the model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelInfo {
+    pub height: usize,
+    pub width: usize,
+    pub fps: f64,
+    /// Actions per chunk.
+    pub horizon: usize,
+    /// New frames per chunk (= horizon).
+    pub frames_per_chunk: usize,
+    pub cond_mode: CondMode,
+    pub embodiments: Vec<EmbodimentInfo>,
+    pub default_steps: usize,
+    pub default_chunks: usize,
+    pub max_chunks: usize,
+    pub default_guidance: f64,
+    /// UniT features per chunk `[unit_queries, unit_dim]` and code levels (0 without tokenizer).
+    pub unit_queries: usize,
+    pub unit_dim: usize,
+    pub code_levels: usize,
+    pub backend: String,
+    pub device: String,
+}
+
+/// UniT's view of one action chunk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionEncoding {
+    /// `[queries, dim]` `before_quant` features.
+    pub features: Vec<f32>,
+    pub queries: usize,
+    pub dim: usize,
+    /// `[queries, levels]` residual-VQ code indices.
+    pub indices: Vec<u32>,
+    pub levels: usize,
+}
+
+pub struct WorldModel {
+    pub config: WmConfig,
+    pub dit: Dit,
+    pub autoencoder: Autoencoder,
+    pub tokenizer: Option<UnitTokenizer>,
+    pub normalizers: Vec<Normalizer>,
+    info: ModelInfo,
+    device: Device,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, WmError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| WmError::checkpoint(format!("{}: {e}", path.display())))?;
+    serde_json::from_str(&text).map_err(|e| WmError::checkpoint(format!("{}: {e}", path.display())))
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WmError> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| WmError::checkpoint(format!("{}: {e}", path.display())))
+}
+
+impl WorldModel {
+    /// Assembles a model, checking that its parts fit together.
+    pub fn new(
+        config: WmConfig,
+        dit: Dit,
+        autoencoder: Autoencoder,
+        tokenizer: Option<UnitTokenizer>,
+        normalizers: Vec<Normalizer>,
+        device: &Device,
+    ) -> Result<WorldModel, WmError> {
+        let bad = |m: String| Err(WmError::checkpoint(m));
+        config.dit.validate().map_err(WmError::checkpoint)?;
+        let f = autoencoder.config.spatial_factor() * config.dit.patch;
+        if config.height == 0
+            || config.width == 0
+            || config.height % f != 0
+            || config.width % f != 0
+        {
+            return bad(format!(
+                "frame size {}x{} must be a positive multiple of {f} (autoencoder factor × patch)",
+                config.width, config.height
+            ));
+        }
+        if config.dit.latent_channels != autoencoder.config.latent_channels {
+            return bad(format!(
+                "the DiT expects {} latent channels, the autoencoder makes {}",
+                config.dit.latent_channels, autoencoder.config.latent_channels
+            ));
+        }
+        if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
+            return bad("horizon, sampler steps and max_chunks must be positive".into());
+        }
+        let tokenizer_dim = tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim);
+        match (config.cond.uses_tokenizer(), &tokenizer) {
+            (true, None) => return bad(format!("mode `{}` needs {TOKENIZER_DIR}/", config.cond)),
+            (false, Some(_)) => return bad(format!("mode `{}` takes no tokenizer", config.cond)),
+            _ => {}
+        }
+        let widths = config.cond.dit_widths(tokenizer_dim);
+        if widths != (config.dit.context_dim, config.dit.frame_cond_dim) {
+            return bad(format!(
+                "mode `{}` needs DiT condition widths (context {}, per-frame {}), the config has ({}, {})",
+                config.cond, widths.0, widths.1, config.dit.context_dim, config.dit.frame_cond_dim
+            ));
+        }
+        if normalizers.is_empty() {
+            return bad(format!("{NORMALIZERS_FILE} lists no embodiment"));
+        }
+        let registry = Registry::builtin();
+        let mut embodiments = Vec::new();
+        for n in &normalizers {
+            let e = registry.get(&n.embodiment).map_err(WmError::checkpoint)?;
+            if let Some(t) = &tokenizer
+                && n.embodiment_id as usize >= t.config.num_embodiments()
+            {
+                return bad(format!(
+                    "embodiment {} has id {}, the tokenizer knows {} ids",
+                    n.embodiment,
+                    n.embodiment_id,
+                    t.config.num_embodiments()
+                ));
+            }
+            embodiments.push(EmbodimentInfo {
+                name: e.name.clone(),
+                id: e.id,
+                state_dim: e.state_dim(),
+                action_dim: e.action_dim(),
+                state_names: e.state_names(),
+                action_names: e.action_names(),
+            });
+        }
+        let info = ModelInfo {
+            height: config.height,
+            width: config.width,
+            fps: config.fps,
+            horizon: config.horizon,
+            frames_per_chunk: config.horizon,
+            cond_mode: config.cond,
+            embodiments,
+            default_steps: config.sampler.steps,
+            default_chunks: config.default_chunks.min(config.max_chunks),
+            max_chunks: config.max_chunks,
+            default_guidance: config.guidance,
+            unit_queries: tokenizer.as_ref().map_or(0, |t| t.config.query_num),
+            unit_dim: tokenizer_dim,
+            code_levels: tokenizer
+                .as_ref()
+                .map_or(0, |t| t.config.vq_cfg.stages.len().max(1)),
+            backend: "burn-flex (CPU)".into(),
+            device: format!("{device:?}"),
+        };
+        Ok(WorldModel {
+            config,
+            dit,
+            autoencoder,
+            tokenizer,
+            normalizers,
+            info,
+            device: device.clone(),
+        })
+    }
+
+    pub fn load(dir: &Path, device: &Device) -> Result<WorldModel, WmError> {
+        let config: WmConfig = read_json(&dir.join(CONFIG_FILE))?;
+        config.dit.validate().map_err(WmError::checkpoint)?;
+        let mut dit = config.dit.init(device);
+        let path = dir.join(MODEL_FILE);
+        let result = dit
+            .load_from(&mut SafetensorsStore::from_file(&path))
+            .map_err(|e| WmError::checkpoint(format!("{}: {e}", path.display())))?;
+        if !result.missing.is_empty() || !result.errors.is_empty() {
+            return Err(WmError::checkpoint(format!(
+                "{}: does not fit the config ({} tensors missing, {} errors; first: {:?})",
+                path.display(),
+                result.missing.len(),
+                result.errors.len(),
+                result.missing.first()
+            )));
+        }
+        let autoencoder =
+            Autoencoder::load(&dir.join(AUTOENCODER_DIR), device).map_err(WmError::checkpoint)?;
+        let tok_dir = dir.join(TOKENIZER_DIR);
+        let tokenizer = if config.cond.uses_tokenizer() {
+            Some(
+                UnitTokenizer::load(&tok_dir, device)
+                    .map_err(|e| WmError::checkpoint(format!("{}: {e}", tok_dir.display())))?
+                    .0,
+            )
+        } else {
+            None
+        };
+        let normalizers: Vec<Normalizer> = read_json(&dir.join(NORMALIZERS_FILE))?;
+        WorldModel::new(config, dit, autoencoder, tokenizer, normalizers, device)
+    }
+
+    /// Writes the whole checkpoint into `dir` (each file through a temporary name).
+    pub fn save(&self, dir: &Path) -> Result<(), WmError> {
+        let io = |e: std::io::Error| WmError::checkpoint(format!("{}: {e}", dir.display()));
+        std::fs::create_dir_all(dir).map_err(io)?;
+        let tmp = dir.join(".model.safetensors.partial");
+        self.dit
+            .save_into(&mut SafetensorsStore::from_file(&tmp))
+            .map_err(|e| WmError::checkpoint(format!("{}: {e}", tmp.display())))?;
+        std::fs::rename(&tmp, dir.join(MODEL_FILE)).map_err(io)?;
+        write_atomic(&dir.join(CONFIG_FILE), to_json(&self.config)?.as_bytes())?;
+        write_atomic(
+            &dir.join(NORMALIZERS_FILE),
+            to_json(&self.normalizers)?.as_bytes(),
+        )?;
+        self.autoencoder
+            .save(&dir.join(AUTOENCODER_DIR))
+            .map_err(WmError::checkpoint)?;
+        if let Some(t) = &self.tokenizer {
+            t.save(&dir.join(TOKENIZER_DIR))
+                .map_err(|e| WmError::checkpoint(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The normaliser of an embodiment given by name or numeric id.
+    pub fn normalizer(&self, embodiment: &str) -> Result<&Normalizer, WmError> {
+        let e = embodiment.trim();
+        self.normalizers
+            .iter()
+            .find(|n| n.embodiment == e || e.parse::<u32>().is_ok_and(|id| id == n.embodiment_id))
+            .ok_or_else(|| {
+                let names: Vec<String> = self
+                    .normalizers
+                    .iter()
+                    .map(|n| format!("{} ({})", n.embodiment, n.embodiment_id))
+                    .collect();
+                WmError::invalid(
+                    "embodiment",
+                    format!("one of {}, got `{embodiment}`", names.join(", ")),
+                )
+            })
+    }
+
+    /// Raw state `[state_dim]` and actions `[rows, action_dim]` → unified (normalised, padded)
+    /// state `[UNIFIED_DIM]` and actions `[rows, UNIFIED_DIM]`.
+    pub fn unify(
+        &self,
+        norm: &Normalizer,
+        state: &[f32],
+        actions: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>), WmError> {
+        let info = self
+            .info
+            .embodiments
+            .iter()
+            .find(|e| e.id == norm.embodiment_id)
+            .ok_or_else(|| WmError::Internal(format!("no info for {}", norm.embodiment)))?;
+        check_values("state", state, info.state_dim, &norm.embodiment)?;
+        check_values("actions", actions, info.action_dim, &norm.embodiment)?;
+        let invalid = |field: &str| {
+            let field = field.to_string();
+            move |e: wmunit_data::DataError| WmError::invalid(field.clone(), e.to_string())
+        };
+        let state = pad_state(&norm.encode_state(state).map_err(invalid("state"))?).0;
+        let mut enc = Vec::with_capacity(actions.len());
+        for row in actions.chunks_exact(info.action_dim) {
+            enc.extend(norm.encode_action(row).map_err(invalid("actions"))?);
+        }
+        let actions = pad_actions(&enc, norm.action_width())
+            .map_err(invalid("actions"))?
+            .0;
+        Ok((state, actions))
+    }
+
+    /// UniT `before_quant` features and code indices of one chunk (`actions [horizon, action_dim]`
+    /// in the embodiment's raw units; chunks shorter than the tokenizer's window are held at their
+    /// last action).
+    pub fn encode_actions(
+        &self,
+        embodiment: &str,
+        state: &[f32],
+        actions: &[f32],
+    ) -> Result<ActionEncoding, WmError> {
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            WmError::invalid(
+                "checkpoint",
+                format!(
+                    "a checkpoint with a UniT tokenizer; this one uses mode `{}`",
+                    self.config.cond
+                ),
+            )
+        })?;
+        let norm = self.normalizer(embodiment)?;
+        let (state, actions) = self.unify(norm, state, actions)?;
+        let rows = actions.len() / UNIFIED_DIM;
+        let th = tok.config.action_horizon;
+        if rows == 0 || rows > th {
+            return Err(WmError::invalid(
+                "actions",
+                format!("1 to {th} rows (the tokenizer's horizon), got {rows}"),
+            ));
+        }
+        let mut padded = Vec::with_capacity(th * UNIFIED_DIM);
+        for i in 0..th {
+            let r = i.min(rows - 1);
+            padded.extend_from_slice(&actions[r * UNIFIED_DIM..(r + 1) * UNIFIED_DIM]);
+        }
+        let d = &self.device;
+        let input = TokenizerInput {
+            actions: Tensor::from_data(TensorData::new(padded, [1, th, UNIFIED_DIM]), d),
+            state: Tensor::from_data(TensorData::new(state, [1, 1, UNIFIED_DIM]), d),
+            embodiment_id: Tensor::<1, Int>::from_ints([i64::from(norm.embodiment_id)], d),
+            presence: Presence::action_only(1),
+            obs_features: None,
+            goal_features: None,
+        };
+        let out = tok
+            .tokenize(&input)
+            .map_err(|e| WmError::Internal(e.to_string()))?;
+        let [_, queries, dim] = out.before_quant.dims();
+        let levels = out.quantized.indices.dims()[2];
+        let features = out
+            .before_quant
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| WmError::Internal(format!("{e:?}")))?;
+        let indices = out
+            .quantized
+            .indices
+            .into_data()
+            .try_into_vec_as::<i64>()
+            .map_err(|e| WmError::Internal(format!("{e:?}")))?
+            .into_iter()
+            .map(|i| i as u32)
+            .collect();
+        Ok(ActionEncoding {
+            features,
+            queries,
+            dim,
+            indices,
+            levels,
+        })
+    }
+}
+
+/// Rows of `width` finite values.
+fn check_values(field: &str, v: &[f32], width: usize, embodiment: &str) -> Result<(), WmError> {
+    if v.is_empty() || width == 0 || !v.len().is_multiple_of(width) {
+        return Err(WmError::invalid(
+            field,
+            format!(
+                "rows of {width} values for {embodiment}, got {} values",
+                v.len()
+            ),
+        ));
+    }
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(WmError::invalid(
+            field,
+            format!("finite values, value {i} is {}", v[i]),
+        ));
+    }
+    Ok(())
+}
+
+fn to_json<T: Serialize>(v: &T) -> Result<String, WmError> {
+    serde_json::to_string_pretty(v)
+        .map(|s| s + "\n")
+        .map_err(|e| WmError::Internal(e.to_string()))
+}

@@ -1,0 +1,356 @@
+//! Autoregressive rollouts: each chunk is sampled from noise conditioned on the last generated
+//! frame (re-encoded from its RGB8 pixels, exactly what a client receives) and the next action
+//! chunk; K chunks make the video. `start` validates a request and encodes its observation;
+//! `step` advances any set of rollouts by one chunk in one batched forward per sampler step, which
+//! is how the server batches concurrent requests. Each rollout draws its noise from its own
+//! seeded generator, so its frames do not depend on what it was batched with.
+
+use burn::tensor::{Tensor, TensorData};
+use wmunit_data::rng::Rng;
+use wmunit_video::Frame;
+
+use super::condition::ChunkBatch;
+use super::dit::DitCondition;
+use super::error::WmError;
+use super::frames::{frames_to_tensor, tensor_to_frames};
+use super::pipeline::WorldModel;
+use super::sampler::{SamplerConfig, guided_rows};
+
+/// Largest accepted number of sampler steps.
+pub const MAX_STEPS: usize = 1000;
+/// Largest accepted guidance weight.
+pub const MAX_GUIDANCE: f32 = 50.0;
+
+/// One rollout request, in the embodiment's raw units.
+#[derive(Debug, Clone)]
+pub struct RolloutSpec {
+    /// The conditioning frame; must be exactly the model's `width × height` (rejected, not
+    /// resized, so a client never gets video of a silently changed scene).
+    pub observation: Frame,
+    /// Embodiment name (`tabletop_human`) or numeric id.
+    pub embodiment: String,
+    /// `[state_dim]` (the state at the first chunk, reused for later chunks) or
+    /// `[chunks, state_dim]` (the state at each chunk's start, when known).
+    pub state: Vec<f32>,
+    /// `[chunks, horizon, action_dim]`, row-major.
+    pub actions: Vec<f32>,
+    pub chunks: usize,
+    /// Sampler steps; `None` = the checkpoint's default.
+    pub steps: Option<usize>,
+    /// Classifier-free guidance weight; `None` = the checkpoint's default.
+    pub guidance: Option<f32>,
+    pub seed: u64,
+}
+
+/// A rollout in progress.
+#[derive(Debug, Clone)]
+pub struct Rollout {
+    /// `[C·h·w]` latent of the frame the next chunk starts from.
+    latent: Vec<f32>,
+    /// Per chunk: unified actions `[horizon, UNIFIED_DIM]` and state `[UNIFIED_DIM]`.
+    chunks: Vec<(Vec<f32>, Vec<f32>)>,
+    embodiment_id: u32,
+    sampler: SamplerConfig,
+    guidance: f64,
+    rng: Rng,
+    done: usize,
+}
+
+impl Rollout {
+    pub fn chunks_total(&self) -> usize {
+        self.chunks.len()
+    }
+    pub fn chunks_done(&self) -> usize {
+        self.done
+    }
+    pub fn is_done(&self) -> bool {
+        self.done >= self.chunks.len()
+    }
+    pub fn steps(&self) -> usize {
+        self.sampler.steps
+    }
+}
+
+impl WorldModel {
+    /// Validates a request and encodes its observation; no chunk is generated yet.
+    pub fn start(&self, spec: RolloutSpec) -> Result<Rollout, WmError> {
+        let info = self.info();
+        let (w, h) = spec.observation.dimensions();
+        if (w as usize, h as usize) != (info.width, info.height) {
+            return Err(WmError::invalid(
+                "observation",
+                format!("a {}x{} RGB image, got {w}x{h}", info.width, info.height),
+            ));
+        }
+        if spec.chunks == 0 || spec.chunks > info.max_chunks {
+            return Err(WmError::invalid(
+                "chunks",
+                format!("1 to {}, got {}", info.max_chunks, spec.chunks),
+            ));
+        }
+        let norm = self.normalizer(&spec.embodiment)?;
+        let e = info
+            .embodiments
+            .iter()
+            .find(|e| e.id == norm.embodiment_id)
+            .ok_or_else(|| WmError::Internal(format!("no info for {}", norm.embodiment)))?;
+        let (hz, k) = (info.horizon, spec.chunks);
+        if spec.actions.len() != k * hz * e.action_dim {
+            return Err(WmError::invalid(
+                "actions",
+                format!(
+                    "{k} chunks × {hz} actions × {} values = {} values for {}, got {}",
+                    e.action_dim,
+                    k * hz * e.action_dim,
+                    e.name,
+                    spec.actions.len()
+                ),
+            ));
+        }
+        let states_given = if spec.state.len() == e.state_dim {
+            1
+        } else if spec.state.len() == k * e.state_dim {
+            k
+        } else {
+            return Err(WmError::invalid(
+                "state",
+                format!(
+                    "{} values (or {k} × {} for per-chunk states) for {}, got {}",
+                    e.state_dim,
+                    e.state_dim,
+                    e.name,
+                    spec.state.len()
+                ),
+            ));
+        };
+        let steps = spec.steps.unwrap_or(self.config.sampler.steps);
+        if steps == 0 || steps > MAX_STEPS {
+            return Err(WmError::invalid(
+                "steps",
+                format!("1 to {MAX_STEPS}, got {steps}"),
+            ));
+        }
+        let guidance = spec.guidance.unwrap_or(self.config.guidance as f32);
+        if !guidance.is_finite() || !(0.0..=MAX_GUIDANCE).contains(&guidance) {
+            return Err(WmError::invalid(
+                "guidance",
+                format!("a finite weight in 0..={MAX_GUIDANCE}, got {guidance}"),
+            ));
+        }
+        let mut chunks = Vec::with_capacity(k);
+        for c in 0..k {
+            let s = if states_given == 1 { 0 } else { c };
+            let state = &spec.state[s * e.state_dim..(s + 1) * e.state_dim];
+            let actions = &spec.actions[c * hz * e.action_dim..(c + 1) * hz * e.action_dim];
+            let (state, actions) = self.unify(norm, state, actions)?;
+            chunks.push((actions, state));
+        }
+        let latent = self.encode_latents(&[&spec.observation])?.remove(0);
+        Ok(Rollout {
+            latent,
+            chunks,
+            embodiment_id: norm.embodiment_id,
+            sampler: SamplerConfig {
+                steps,
+                ..self.config.sampler
+            },
+            guidance: f64::from(guidance),
+            rng: Rng::derive(spec.seed, "rollout-noise", 0),
+            done: 0,
+        })
+    }
+
+    /// Frames → one latent `[C·h·w]` per frame.
+    fn encode_latents(&self, frames: &[&Frame]) -> Result<Vec<Vec<f32>>, WmError> {
+        let z = self
+            .autoencoder
+            .encode_frames(frames_to_tensor(frames, self.device()));
+        let n = frames.len();
+        let v = z
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| WmError::Internal(format!("{e:?}")))?;
+        let per = v.len() / n.max(1);
+        Ok(v.chunks_exact(per).map(<[f32]>::to_vec).collect())
+    }
+
+    /// The next chunk of every rollout in `batch` (`horizon` frames each), batched across rollouts
+    /// that share a sampler. Finished rollouts are an error.
+    pub fn step(&self, batch: &mut [&mut Rollout]) -> Result<Vec<Vec<Frame>>, WmError> {
+        if let Some(i) = batch.iter().position(|r| r.is_done()) {
+            return Err(WmError::Internal(format!(
+                "rollout {i} of the batch is finished"
+            )));
+        }
+        let mut out: Vec<Option<Vec<Frame>>> = vec![None; batch.len()];
+        let mut pending: Vec<usize> = (0..batch.len()).collect();
+        while let Some(&first) = pending.first() {
+            let sampler = batch[first].sampler;
+            let (group, rest): (Vec<usize>, Vec<usize>) =
+                pending.iter().partition(|&&i| batch[i].sampler == sampler);
+            pending = rest;
+            let mut members: Vec<&mut Rollout> = Vec::with_capacity(group.len());
+            // Disjoint mutable borrows of the group's rollouts.
+            for (i, r) in batch.iter_mut().enumerate() {
+                if group.contains(&i) {
+                    members.push(r);
+                }
+            }
+            let frames = self.step_group(&mut members, sampler)?;
+            for (i, f) in group.into_iter().zip(frames) {
+                out[i] = Some(f);
+            }
+        }
+        out.into_iter()
+            .map(|f| f.ok_or_else(|| WmError::Internal("a rollout got no chunk".into())))
+            .collect()
+    }
+
+    fn step_group(
+        &self,
+        group: &mut [&mut Rollout],
+        sampler: SamplerConfig,
+    ) -> Result<Vec<Vec<Frame>>, WmError> {
+        let device = self.device().clone();
+        let n = group.len();
+        let hz = self.config.horizon;
+        let (c, lh, lw) = self.latent_shape();
+        let per = c * lh * lw;
+
+        let mut x0 = Vec::with_capacity(n * per);
+        let mut noise = Vec::with_capacity(n * hz * per);
+        let mut chunks = ChunkBatch::new(hz);
+        let mut weights = Vec::with_capacity(n);
+        for r in group.iter_mut() {
+            x0.extend_from_slice(&r.latent);
+            noise.extend((0..hz * per).map(|_| r.rng.normal() as f32));
+            let (actions, state) = &r.chunks[r.done];
+            chunks.push(actions, state, r.embodiment_id);
+            weights.push(r.guidance as f32);
+        }
+        let x0 = Tensor::<5>::from_data(TensorData::new(x0, [n, 1, c, lh, lw]), &device);
+        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, hz, c, lh, lw]), &device);
+        let cfg = weights.iter().any(|&w| w != 1.0);
+        let keep: Vec<bool> = if cfg {
+            (0..2 * n).map(|i| i < n).collect()
+        } else {
+            vec![true; n]
+        };
+        let mut both = chunks.clone();
+        if cfg {
+            both.actions.extend_from_slice(&chunks.actions);
+            both.state.extend_from_slice(&chunks.state);
+            both.embodiment_ids
+                .extend_from_slice(&chunks.embodiment_ids);
+        }
+        let cond = self
+            .config
+            .cond
+            .condition(self.tokenizer.as_ref(), &both, &keep, &device)?;
+        let weights = Tensor::<5>::from_data(TensorData::new(weights, [n, 1, 1, 1, 1]), &device);
+        let rows = keep.len();
+        let x0_rows = if cfg {
+            Tensor::cat(vec![x0.clone(), x0.clone()], 0)
+        } else {
+            x0.clone()
+        };
+        let velocity = |x: Tensor<5>, tau: f64| -> Tensor<5> {
+            let x = if cfg {
+                Tensor::cat(vec![x.clone(), x], 0)
+            } else {
+                x
+            };
+            let v = self.velocity(x0_rows.clone(), x, tau, rows, &cond);
+            if cfg {
+                guided_rows(
+                    v.clone().narrow(0, 0, n),
+                    v.narrow(0, n, n),
+                    weights.clone(),
+                )
+            } else {
+                v
+            }
+        };
+        let latents = sampler.sample(noise, velocity);
+        let decoded = self
+            .autoencoder
+            .decode_frames(latents.reshape([n * hz, c, lh, lw]));
+        let frames = tensor_to_frames(decoded)?;
+        let chunked: Vec<Vec<Frame>> = frames.chunks_exact(hz).map(<[Frame]>::to_vec).collect();
+        let last: Vec<&Frame> = chunked.iter().filter_map(|f| f.last()).collect();
+        let next = self.encode_latents(&last)?;
+        for (r, z) in group.iter_mut().zip(next) {
+            r.latent = z;
+            r.done += 1;
+        }
+        Ok(chunked)
+    }
+
+    /// The DiT's velocity for the `horizon` noisy frames `x` following the clean frames `x0`.
+    fn velocity(
+        &self,
+        x0: Tensor<5>,
+        x: Tensor<5>,
+        tau: f64,
+        rows: usize,
+        cond: &DitCondition,
+    ) -> Tensor<5> {
+        let hz = self.config.horizon;
+        let input = Tensor::cat(vec![x0, x], 1);
+        let times = frame_times(&vec![tau; rows], hz, self.device());
+        self.dit.forward(input, times, cond).narrow(1, 1, hz)
+    }
+
+    /// `(C, h, w)` of one frame's latent.
+    pub fn latent_shape(&self) -> (usize, usize, usize) {
+        let f = self.autoencoder.config.spatial_factor();
+        (
+            self.autoencoder.config.latent_channels,
+            self.config.height / f,
+            self.config.width / f,
+        )
+    }
+
+    /// Runs rollouts to the end, batched together, calling `on_chunk(rollout, chunk, frames)` as
+    /// each chunk is ready. Returns each rollout's generated frames (`chunks × horizon`; the
+    /// observation is not repeated).
+    pub fn rollout(
+        &self,
+        specs: Vec<RolloutSpec>,
+        mut on_chunk: impl FnMut(usize, usize, &[Frame]),
+    ) -> Result<Vec<Vec<Frame>>, WmError> {
+        let mut rollouts = specs
+            .into_iter()
+            .map(|s| self.start(s))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut videos: Vec<Vec<Frame>> = vec![Vec::new(); rollouts.len()];
+        loop {
+            let mut active: Vec<(usize, &mut Rollout)> = rollouts
+                .iter_mut()
+                .enumerate()
+                .filter(|(_, r)| !r.is_done())
+                .collect();
+            if active.is_empty() {
+                break;
+            }
+            let ids: Vec<(usize, usize)> = active.iter().map(|(i, r)| (*i, r.done)).collect();
+            let mut refs: Vec<&mut Rollout> = active.iter_mut().map(|(_, r)| &mut **r).collect();
+            let frames = self.step(&mut refs)?;
+            for ((i, chunk), f) in ids.into_iter().zip(frames) {
+                on_chunk(i, chunk, &f);
+                videos[i].extend(f);
+            }
+        }
+        Ok(videos)
+    }
+}
+
+/// Per-frame times `[rows, 1 + horizon]` for one τ per row: the conditioning frame is clean (τ = 1).
+pub fn frame_times(tau: &[f64], horizon: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    let mut t = Vec::with_capacity(tau.len() * (horizon + 1));
+    for &x in tau {
+        t.push(1.0f32);
+        t.extend(std::iter::repeat_n(x as f32, horizon));
+    }
+    Tensor::from_data(TensorData::new(t, [tau.len(), horizon + 1]), device)
+}

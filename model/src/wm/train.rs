@@ -1,0 +1,108 @@
+//! The world model's training objective and weight averaging.
+//!
+//! Flow matching on a chunk: the conditioning frame's latent stays clean (τ = 1) and is left out
+//! of the loss; the `horizon` frames after it are noised to `X^τ = τ·X + (1 − τ)·ε` and the DiT
+//! regresses the velocity `X − ε`.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Tensor, TensorData};
+
+use super::dit::{Dit, DitCondition};
+use super::flow::{interpolate, target_velocity};
+use super::rollout::frame_times;
+
+/// `‖v(X^τ, τ) − (X − ε)‖²` averaged over the generated frames. `latents [B, 1 + H, C, h, w]`
+/// are clean, `noise [B, H, C, h, w]`, one `tau` per sample.
+pub fn flow_matching_loss(
+    dit: &Dit,
+    latents: Tensor<5>,
+    cond: &DitCondition,
+    tau: &[f64],
+    noise: Tensor<5>,
+) -> Tensor<1> {
+    let [b, t, ..] = latents.dims();
+    let hz = t - 1;
+    let device = latents.device();
+    let x0 = latents.clone().narrow(1, 0, 1);
+    let future = latents.narrow(1, 1, hz);
+    let taus: Vec<f32> = tau.iter().map(|&x| x as f32).collect();
+    let tau_rows = Tensor::<1>::from_data(TensorData::new(taus, [b]), &device);
+    let noisy = interpolate(future.clone(), noise.clone(), tau_rows);
+    let v = dit
+        .forward(
+            Tensor::cat(vec![x0, noisy], 1),
+            frame_times(tau, hz, &device),
+            cond,
+        )
+        .narrow(1, 1, hz);
+    (v - target_velocity(future, noise)).square().mean()
+}
+
+/// Exponential moving average of a module's float parameters: `ema ← d·ema + (1 − d)·model`.
+pub fn ema_update<M: Module>(ema: M, model: &M, decay: f64) -> M {
+    struct Collect(Vec<Tensor<1>>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(param.val().reshape([-1]));
+        }
+    }
+    struct Blend {
+        source: std::vec::IntoIter<Tensor<1>>,
+        decay: f64,
+    }
+    impl ModuleMapper for Blend {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (decay, source) = (self.decay, self.source.next());
+            param.map(|t| match source {
+                Some(s) => {
+                    let shape = t.shape();
+                    t * decay + s.reshape(shape) * (1.0 - decay)
+                }
+                None => t,
+            })
+        }
+    }
+    let mut collect = Collect(Vec::new());
+    model.visit(&mut collect);
+    ema.map(&mut Blend {
+        source: collect.0.into_iter(),
+        decay,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wm::CondMode;
+    use crate::wm::tiny::tiny_model;
+    use burn::tensor::{Device, Distribution};
+
+    #[test]
+    fn loss_is_finite_and_ema_moves_towards_the_model() {
+        let device = Device::flex();
+        let m = tiny_model(CondMode::Raw, &device).unwrap();
+        let latents = Tensor::<5>::random([2, 5, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let noise = Tensor::<5>::random([2, 4, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
+        };
+        let loss =
+            flow_matching_loss(&m.dit, latents, &cond, &[0.2, 0.9], noise).into_scalar::<f32>();
+        assert!(loss.is_finite() && loss > 0.0, "{loss}");
+
+        let a = m.dit.patch_in.weight.val();
+        let zero = m.dit.clone().map(&mut Zero);
+        let half = ema_update(zero, &m.dit, 0.5);
+        let got = half.patch_in.weight.val();
+        let diff = (got - a * 0.5).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-7, "{diff}");
+    }
+
+    struct Zero;
+    impl ModuleMapper for Zero {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| t.zeros_like())
+        }
+    }
+}

@@ -1,0 +1,204 @@
+#![allow(clippy::unwrap_used)]
+//! The world model's engine on tiny random checkpoints: checkpoints round-trip, rollouts are
+//! deterministic per seed and independent of their batch companions, chunks arrive in order, and
+//! every bad request is refused with the field named.
+
+use burn::tensor::Device;
+use wmunit_model::wm::tiny::{tiny_config, tiny_model, write_tiny_checkpoint};
+use wmunit_model::wm::{CondMode, RolloutSpec, WmError, WorldModel};
+use wmunit_video::Frame;
+
+fn observation(seed: u8) -> Frame {
+    Frame::from_fn(32, 32, |x, y| {
+        image::Rgb([(x * 8) as u8 ^ seed, (y * 8) as u8, seed.wrapping_mul(3)])
+    })
+}
+
+fn spec(wm: &WorldModel, embodiment: &str, chunks: usize, seed: u64) -> RolloutSpec {
+    let info = wm.info();
+    let e = info
+        .embodiments
+        .iter()
+        .find(|e| e.name == embodiment)
+        .unwrap();
+    let n = chunks * info.horizon * e.action_dim;
+    RolloutSpec {
+        observation: observation(seed as u8),
+        embodiment: embodiment.into(),
+        state: (0..e.state_dim).map(|i| 0.1 * i as f32).collect(),
+        actions: (0..n).map(|i| ((i as f32) * 0.37).sin()).collect(),
+        chunks,
+        steps: None,
+        guidance: None,
+        seed,
+    }
+}
+
+#[test]
+fn checkpoints_round_trip_and_rollouts_are_deterministic() {
+    let device = Device::flex();
+    for cond in [CondMode::Unit, CondMode::Raw] {
+        let dir = tempfile::tempdir().unwrap();
+        write_tiny_checkpoint(dir.path(), cond, 7).unwrap();
+        let wm = WorldModel::load(dir.path(), &device).unwrap();
+        assert_eq!(wm.config, tiny_config(cond));
+        let mut order = Vec::new();
+        let a = wm
+            .rollout(vec![spec(&wm, "tabletop_human", 3, 1)], |r, c, f| {
+                order.push((r, c, f.len()))
+            })
+            .unwrap();
+        assert_eq!(order, vec![(0, 0, 4), (0, 1, 4), (0, 2, 4)]);
+        assert_eq!(a[0].len(), 12);
+        assert!(a[0].iter().all(|f| f.dimensions() == (32, 32)));
+        let again = wm
+            .rollout(vec![spec(&wm, "tabletop_human", 3, 1)], |_, _, _| {})
+            .unwrap();
+        assert_eq!(a, again, "{cond}: same seed, same frames");
+        let other = wm
+            .rollout(vec![spec(&wm, "tabletop_human", 3, 2)], |_, _, _| {})
+            .unwrap();
+        assert_ne!(
+            a[0], other[0],
+            "{cond}: another seed (and observation) differs"
+        );
+        // Saving the loaded model and loading it again changes nothing.
+        let dir2 = tempfile::tempdir().unwrap();
+        wm.save(dir2.path()).unwrap();
+        let back = WorldModel::load(dir2.path(), &device).unwrap();
+        let b = back
+            .rollout(vec![spec(&wm, "tabletop_human", 3, 1)], |_, _, _| {})
+            .unwrap();
+        assert_eq!(a, b);
+    }
+}
+
+#[test]
+fn batching_does_not_change_a_rollout_and_mixed_requests_batch() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Unit, &device).unwrap();
+    let alone = wm
+        .rollout(vec![spec(&wm, "tabletop_humanoid", 2, 5)], |_, _, _| {})
+        .unwrap();
+    let mut guided = spec(&wm, "tabletop_human", 3, 9);
+    guided.guidance = Some(3.0);
+    let mut more_steps = spec(&wm, "tabletop_human", 1, 4);
+    more_steps.steps = Some(3);
+    let mut seen = Vec::new();
+    let batch = wm
+        .rollout(
+            vec![spec(&wm, "tabletop_humanoid", 2, 5), guided, more_steps],
+            |r, c, _| seen.push((r, c)),
+        )
+        .unwrap();
+    assert_eq!(seen, vec![(0, 0), (1, 0), (2, 0), (0, 1), (1, 1), (1, 2)]);
+    assert_eq!([batch[0].len(), batch[1].len(), batch[2].len()], [8, 12, 4]);
+    let max_diff = alone[0]
+        .iter()
+        .zip(&batch[0])
+        .flat_map(|(a, b)| {
+            a.as_raw()
+                .iter()
+                .zip(b.as_raw())
+                .map(|(x, y)| x.abs_diff(*y))
+        })
+        .max()
+        .unwrap();
+    assert!(
+        max_diff <= 1,
+        "batch companions changed the frames by {max_diff}/255"
+    );
+    // Guidance changes the result.
+    let mut g1 = spec(&wm, "tabletop_human", 1, 9);
+    g1.guidance = Some(1.0);
+    let mut g3 = g1.clone();
+    g3.guidance = Some(3.0);
+    let out = wm.rollout(vec![g1, g3], |_, _, _| {}).unwrap();
+    assert_ne!(out[0], out[1]);
+}
+
+fn field(e: WmError) -> String {
+    match e {
+        WmError::Invalid { field, .. } => field,
+        other => panic!("expected a bad-request error, got {other}"),
+    }
+}
+
+#[test]
+fn bad_requests_name_their_field() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Raw, &device).unwrap();
+    let base = spec(&wm, "tabletop_human", 2, 0);
+    let mut cases: Vec<(&str, RolloutSpec)> = Vec::new();
+    let mut s = base.clone();
+    s.observation = Frame::new(64, 32);
+    cases.push(("observation", s));
+    let mut s = base.clone();
+    s.embodiment = "octopus".into();
+    cases.push(("embodiment", s));
+    let mut s = base.clone();
+    s.actions.pop();
+    cases.push(("actions", s));
+    let mut s = base.clone();
+    s.actions[3] = f32::NAN;
+    cases.push(("actions", s));
+    let mut s = base.clone();
+    s.state[0] = f32::INFINITY;
+    cases.push(("state", s));
+    let mut s = base.clone();
+    s.state.push(0.0);
+    cases.push(("state", s));
+    let mut s = base.clone();
+    s.chunks = 0;
+    cases.push(("chunks", s));
+    let mut s = base.clone();
+    s.chunks = 9;
+    cases.push(("chunks", s));
+    let mut s = base.clone();
+    s.steps = Some(0);
+    cases.push(("steps", s));
+    let mut s = base.clone();
+    s.guidance = Some(f32::NAN);
+    cases.push(("guidance", s));
+    for (want, s) in cases {
+        let e = wm.start(s).unwrap_err();
+        let msg = e.to_string();
+        assert_eq!(field(e), want, "{msg}");
+    }
+    // By id works like by name; per-chunk states are accepted.
+    let mut s = base.clone();
+    s.embodiment = "10".into();
+    s.state = [base.state.clone(), base.state.clone()].concat();
+    assert_eq!(wm.start(s).unwrap().chunks_total(), 2);
+    // A raw checkpoint has no tokenizer to encode actions with.
+    let e = wm.encode_actions("tabletop_human", &base.state, &base.actions[..32]);
+    assert_eq!(field(e.unwrap_err()), "checkpoint");
+}
+
+#[test]
+fn encode_actions_and_mismatched_checkpoints() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Unit, &device).unwrap();
+    let s = spec(&wm, "tabletop_humanoid", 1, 0);
+    let enc = wm
+        .encode_actions("tabletop_humanoid", &s.state, &s.actions)
+        .unwrap();
+    assert_eq!(enc.features.len(), enc.queries * enc.dim);
+    assert_eq!(enc.indices.len(), enc.queries * enc.levels);
+    assert_eq!(
+        (enc.queries, enc.dim),
+        (wm.info().unit_queries, wm.info().unit_dim)
+    );
+    assert!(enc.features.iter().all(|x| x.is_finite()));
+
+    // A config claiming another mode than its weights is refused at load.
+    let dir = tempfile::tempdir().unwrap();
+    write_tiny_checkpoint(dir.path(), CondMode::Raw, 0).unwrap();
+    let path = dir.path().join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("\"raw\"", "\"unit\"");
+    std::fs::write(&path, text).unwrap();
+    let e = WorldModel::load(dir.path(), &device).err().unwrap();
+    assert!(matches!(e, WmError::Checkpoint(_)), "{e}");
+}
