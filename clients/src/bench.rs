@@ -20,6 +20,9 @@ pub enum BenchCommand {
     /// Tabletop benchmark generator speed: simulation and rendering on one core, and
     /// whole-dataset writing (H.264 + parquet) on all cores.
     Tabletop(crate::bench_tabletop::TabletopArgs),
+    /// The gRPC service under load: N concurrent clients against an in-process server, at
+    /// several --max-batch values.
+    Serve(crate::bench_serve::ServeBenchArgs),
 }
 
 #[derive(Args)]
@@ -141,6 +144,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     let args = match cmd {
         BenchCommand::Metrics(args) => args,
         BenchCommand::Tabletop(args) => return crate::bench_tabletop::run(args),
+        BenchCommand::Serve(args) => return crate::bench_serve::run(args),
     };
     let (a, b) = frames();
     let device = wmunit_metrics::default_device();

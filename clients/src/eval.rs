@@ -33,6 +33,8 @@ pub struct EvalArgs {
     /// Score only shard i of n (`i/n`, 0-based); the report carries FVD statistics for `merge`.
     #[arg(long)]
     shard: Option<String>,
+    #[command(flatten)]
+    server: crate::eval_server::ServerEvalArgs,
 }
 
 #[derive(Subcommand)]
@@ -120,13 +122,19 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         let merged = eval::merge(&reports)?;
         return emit(&merged, out.as_ref(), csv.as_ref());
     }
-    let (Some(pred), Some(reference)) = (args.pred, args.reference) else {
-        bail!("wmunit eval needs --pred DIR and --ref DIR (or the `merge` subcommand)");
-    };
     let config = EvalConfig {
         metrics: Metric::parse_list(&args.metrics)?,
         skip_first: args.skip_first,
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
+    };
+    if args.server.is_set() {
+        let report = crate::eval_server::run(&args.server, &config)?;
+        return emit(&report, args.out.as_ref(), args.csv.as_ref());
+    }
+    let (Some(pred), Some(reference)) = (args.pred, args.reference) else {
+        bail!(
+            "wmunit eval needs --pred DIR and --ref DIR, or --server URL and --data DIR (or the `merge` subcommand)"
+        );
     };
     let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
     if !std::io::stderr().is_terminal() {

@@ -2,12 +2,19 @@
 //! parses and dispatches, so tests can run the real commands in-process.
 
 mod bench;
+mod bench_serve;
 mod bench_tabletop;
 mod data;
+mod demo;
 mod eval;
+mod eval_server;
+mod remote;
+mod rollout;
+mod serve;
 mod tokenizer;
 mod train;
 mod train_autoencoder;
+mod train_wm;
 
 use clap::{Parser, Subcommand};
 use std::ffi::OsString;
@@ -40,6 +47,12 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Run the shipped world model on held-out episodes and write side-by-side videos.
+    Demo(demo::DemoArgs),
+    /// Serve the world model over gRPC (wmunit.v1.WorldModel, health, reflection).
+    Serve(serve::ServeArgs),
+    /// One rollout through a running server, written as a video.
+    Rollout(rollout::RolloutArgs),
 }
 
 /// Runs the CLI with the given arguments (the first is the program name).
@@ -76,6 +89,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Tokenizer(cmd) => tokenizer::run(cmd),
         Command::Train(cmd) => train::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Demo(args) => demo::run(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Rollout(args) => rollout::run(args),
     }
 }
 

@@ -8,7 +8,8 @@ pub mod v1 {
     tonic::include_proto!("wmunit.v1");
 
     /// The encoded `FileDescriptorSet` of this package, for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("wmunit_v1_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("wmunit_v1_descriptor");
 }
 
 pub use v1::FILE_DESCRIPTOR_SET;

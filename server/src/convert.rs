@@ -50,7 +50,7 @@ impl Default for Limits {
         Limits {
             max_chunks: 64,
             max_steps: 256,
-            max_guidance: 100.0,
+            max_guidance: 50.0,
         }
     }
 }
@@ -235,12 +235,19 @@ fn finite(field: &str, v: &[f32]) -> Result<(), Invalid> {
     }
 }
 
-fn state(e: &EmbodimentInfo, state: &[f32]) -> Result<Vec<f32>, Invalid> {
-    if state.len() != e.state_dim {
+/// The state: `state_dim` values, or `chunks * state_dim` (the state at each chunk's start) when
+/// `chunks` is given.
+fn state(e: &EmbodimentInfo, state: &[f32], chunks: Option<usize>) -> Result<Vec<f32>, Invalid> {
+    let ok = state.len() == e.state_dim
+        || chunks.is_some_and(|k| k > 1 && state.len() == k * e.state_dim);
+    if !ok {
+        let per_chunk = chunks.filter(|&k| k > 1).map_or(String::new(), |k| {
+            format!(" (or {k} x {} for per-chunk states)", e.state_dim)
+        });
         return Err(Invalid::new(
             "state",
             format!(
-                "{} values (state_dim of `{}`), got {}",
+                "{} values{per_chunk} (state_dim of `{}`), got {}",
                 e.state_dim,
                 e.name,
                 state.len()
@@ -276,7 +283,10 @@ fn tensor(
     if t.data.len() != n {
         return Err(Invalid::new(
             format!("{field}.data"),
-            format!("{n} values (the product of shape {shape:?}), got {}", t.data.len()),
+            format!(
+                "{n} values (the product of shape {shape:?}), got {}",
+                t.data.len()
+            ),
         ));
     }
     finite(&format!("{field}.data"), &t.data)?;
@@ -303,7 +313,10 @@ pub fn rollout_spec(
     {
         return Err(Invalid::new(
             "steps",
-            format!("1 to {} (or absent for the default {}), got {s}", limits.max_steps, info.default_steps),
+            format!(
+                "1 to {} (or absent for the default {}), got {s}",
+                limits.max_steps, info.default_steps
+            ),
         ));
     }
     if let Some(g) = req.guidance
@@ -311,7 +324,10 @@ pub fn rollout_spec(
     {
         return Err(Invalid::new(
             "guidance",
-            format!("a finite scale in [0, {}] (or absent for the default {}), got {g}", limits.max_guidance, info.default_guidance),
+            format!(
+                "a finite scale in [0, {}] (or absent for the default {}), got {g}",
+                limits.max_guidance, info.default_guidance
+            ),
         ));
     }
     let Ok(cond) = pb::CondMode::try_from(req.cond_mode) else {
@@ -325,7 +341,10 @@ pub fn rollout_spec(
     {
         return Err(Invalid::new(
             "cond_mode",
-            format!("`{}` (the only mode of this checkpoint) or unspecified, got `{mode}`", info.cond_mode),
+            format!(
+                "`{}` (the only mode of this checkpoint) or unspecified, got `{mode}`",
+                info.cond_mode
+            ),
         ));
     }
     let encoding = match pb::FrameEncoding::try_from(req.frame_encoding) {
@@ -344,7 +363,7 @@ pub fn rollout_spec(
         None => (None, None),
     };
     let e = embodiment(info, "embodiment", name, id)?;
-    let state = state(e, &req.state)?;
+    let state = state(e, &req.state, Some(chunks))?;
     let actions = tensor(
         "actions",
         req.actions.as_ref(),
@@ -368,14 +387,17 @@ pub fn rollout_spec(
 }
 
 /// Validates an action-encoding request.
-pub fn encode_spec(req: &pb::EncodeActionsRequest, info: &EngineInfo) -> Result<EncodeSpec, Invalid> {
+pub fn encode_spec(
+    req: &pb::EncodeActionsRequest,
+    info: &EngineInfo,
+) -> Result<EncodeSpec, Invalid> {
     let (name, id) = match &req.embodiment {
         Some(pb::encode_actions_request::Embodiment::EmbodimentName(n)) => (Some(n.as_str()), None),
         Some(pb::encode_actions_request::Embodiment::EmbodimentId(i)) => (None, Some(*i)),
         None => (None, None),
     };
     let e = embodiment(info, "embodiment", name, id)?;
-    let state = state(e, &req.state)?;
+    let state = state(e, &req.state, None)?;
     let actions = tensor(
         "actions",
         req.actions.as_ref(),
@@ -403,7 +425,10 @@ pub fn encoding_to_pb(e: Encoding) -> pb::EncodeActionsResponse {
 }
 
 /// Encodes generated frames for the wire.
-pub fn encode_frames(frames: &[Frame], encoding: pb::FrameEncoding) -> Result<Vec<Vec<u8>>, String> {
+pub fn encode_frames(
+    frames: &[Frame],
+    encoding: pb::FrameEncoding,
+) -> Result<Vec<Vec<u8>>, String> {
     frames
         .iter()
         .map(|f| match encoding {
@@ -420,8 +445,12 @@ pub fn encode_frames(frames: &[Frame], encoding: pb::FrameEncoding) -> Result<Ve
 
 /// Decodes streamed frames (the client side of [`encode_frames`]).
 pub fn decode_frames(chunk: &pb::RolloutChunk) -> Result<Vec<Frame>, String> {
-    let encoding = pb::FrameEncoding::try_from(chunk.encoding)
-        .map_err(|_| format!("chunk {}: unknown frame encoding {}", chunk.index, chunk.encoding))?;
+    let encoding = pb::FrameEncoding::try_from(chunk.encoding).map_err(|_| {
+        format!(
+            "chunk {}: unknown frame encoding {}",
+            chunk.index, chunk.encoding
+        )
+    })?;
     chunk
         .frames
         .iter()
@@ -461,9 +490,14 @@ mod tests {
         let e = &info.embodiments[0];
         pb::RolloutRequest {
             observation: Some(pb::Image {
-                data: Some(pb::image::Data::Encoded(png(info.width as u32, info.height as u32))),
+                data: Some(pb::image::Data::Encoded(png(
+                    info.width as u32,
+                    info.height as u32,
+                ))),
             }),
-            embodiment: Some(pb::rollout_request::Embodiment::EmbodimentName(e.name.clone())),
+            embodiment: Some(pb::rollout_request::Embodiment::EmbodimentName(
+                e.name.clone(),
+            )),
             state: vec![0.5; e.state_dim],
             actions: Some(pb::FloatTensor {
                 shape: vec![2, info.horizon as u32, e.action_dim as u32],
@@ -491,7 +525,10 @@ mod tests {
         let (spec, enc) = rollout_spec(&valid(&info), &info, &Limits::default()).unwrap();
         assert_eq!(enc, pb::FrameEncoding::Png);
         assert_eq!(spec.chunks, 2);
-        assert_eq!(spec.observation.dimensions(), (info.width as u32, info.height as u32));
+        assert_eq!(
+            spec.observation.dimensions(),
+            (info.width as u32, info.height as u32)
+        );
         assert_eq!(spec.embodiment, info.embodiments[0].name);
     }
 
@@ -518,7 +555,9 @@ mod tests {
         r.frame_encoding = 42;
         assert_eq!(field_of(&r), "frame_encoding");
         let mut r = valid(&info);
-        r.embodiment = Some(pb::rollout_request::Embodiment::EmbodimentName("robot".into()));
+        r.embodiment = Some(pb::rollout_request::Embodiment::EmbodimentName(
+            "robot".into(),
+        ));
         assert_eq!(field_of(&r), "embodiment");
         r.embodiment = Some(pb::rollout_request::Embodiment::EmbodimentId(999));
         assert_eq!(field_of(&r), "embodiment");
@@ -552,7 +591,10 @@ mod tests {
         assert_eq!(field_of(&r), "observation.encoded");
         let mut r = valid(&info);
         r.observation = Some(pb::Image {
-            data: Some(pb::image::Data::Encoded(png(info.width as u32 + 1, info.height as u32))),
+            data: Some(pb::image::Data::Encoded(png(
+                info.width as u32 + 1,
+                info.height as u32,
+            ))),
         });
         assert_eq!(field_of(&r), "observation.encoded");
         let mut r = valid(&info);

@@ -8,7 +8,8 @@
 //! - [`scheduler`]: the thread that owns the model, batches concurrent rollouts chunk by chunk,
 //!   bounds the queue and drops cancelled or expired rollouts within one chunk;
 //! - [`engine`]: the plain Rust API of a world model the scheduler drives ([`Engine`]),
-//!   implemented for the real model by the CLI's adapter and by [`fake::FakeEngine`] for tests.
+//!   implemented for `wmunit_model::wm::WorldModel` ([`world_model`]) and by
+//!   [`fake::FakeEngine`] for tests.
 
 pub mod convert;
 pub mod engine;
@@ -16,6 +17,7 @@ pub mod fake;
 pub mod metrics;
 pub mod scheduler;
 pub mod service;
+pub mod world_model;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -152,7 +154,10 @@ pub async fn serve<E: Engine>(
         }
         () = &mut shutdown => {}
     }
-    info!(grace_s = config.shutdown_grace.as_secs_f64(), "shutting down: finishing in-flight rollouts");
+    info!(
+        grace_s = config.shutdown_grace.as_secs_f64(),
+        "shutting down: finishing in-flight rollouts"
+    );
     health_reporter
         .set_not_serving::<WorldModelServer<WorldModelService>>()
         .await;

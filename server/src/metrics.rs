@@ -8,8 +8,8 @@ use wmunit_proto::v1 as pb;
 
 /// Upper bounds (ms) of the latency buckets.
 const LATENCY_BOUNDS_MS: &[f64] = &[
-    1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0,
-    30000.0, 60000.0,
+    1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0, 30000.0,
+    60000.0,
 ];
 const BATCH_BOUNDS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0];
 
@@ -159,9 +159,7 @@ impl Metrics {
         let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
         let h = self.hist.lock().unwrap_or_else(|p| p.into_inner());
         let frames = get(&self.frames_generated);
-        let busy_s = h
-            .first_request
-            .map_or(0.0, |t| t.elapsed().as_secs_f64());
+        let busy_s = h.first_request.map_or(0.0, |t| t.elapsed().as_secs_f64());
         pb::ServerMetrics {
             uptime_s: self.started.elapsed().as_secs_f64(),
             rollouts_received: get(&self.rollouts_received),

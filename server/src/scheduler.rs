@@ -215,11 +215,7 @@ impl Scheduler {
     /// Waits for the thread to end (call [`Scheduler::begin_shutdown`] or
     /// [`Scheduler::cancel_all`] first).
     pub fn join(&self) {
-        let handle = self
-            .thread
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
+        let handle = self.thread.lock().unwrap_or_else(|p| p.into_inner()).take();
         if let Some(h) = handle
             && h.join().is_err()
         {
@@ -323,7 +319,12 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
             (jobs, encodes, q.phase)
         };
 
-        if phase == Phase::Cancelling || (phase == Phase::Draining && jobs.is_empty() && active.is_empty() && encodes.is_empty()) {
+        if phase == Phase::Cancelling
+            || (phase == Phase::Draining
+                && jobs.is_empty()
+                && active.is_empty()
+                && encodes.is_empty())
+        {
             let mut q = shared.lock();
             let pending: Vec<Job> = q.pending.drain(..).collect();
             let late_encodes: Vec<_> = q.encodes.drain(..).collect();
@@ -339,7 +340,9 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                 finish(metrics, j.id, &j.tx, Outcome::Failed(status()));
             }
             for (_, reply) in encodes.into_iter().chain(late_encodes) {
-                let _ = reply.send(Err(EngineError::Internal("the server is shutting down".into())));
+                let _ = reply.send(Err(EngineError::Internal(
+                    "the server is shutting down".into(),
+                )));
             }
             info!("engine thread stopped");
             return;
@@ -411,7 +414,8 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
         let n = batch.len();
         let t = Instant::now();
         let result = {
-            let mut rollouts: Vec<&mut E::Rollout> = batch.iter_mut().map(|a| &mut a.rollout).collect();
+            let mut rollouts: Vec<&mut E::Rollout> =
+                batch.iter_mut().map(|a| &mut a.rollout).collect();
             guarded("step", || engine.step(&mut rollouts))
         };
         let compute_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -432,7 +436,7 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                         a.done = true;
                     } else if a.rollout.is_done() {
                         metrics.count(&metrics.rollouts_completed);
-                        info!(
+                        debug!(
                             rollout = a.id,
                             chunks = a.rollout.chunks_total(),
                             ms = a.received.elapsed().as_secs_f64() * 1e3,
@@ -649,7 +653,10 @@ mod tests {
         s.submit(b).unwrap();
         s.submit(c).unwrap();
         let a = collect(ra);
-        assert_eq!(a.last().unwrap().as_ref().unwrap_err().code(), tonic::Code::InvalidArgument);
+        assert_eq!(
+            a.last().unwrap().as_ref().unwrap_err().code(),
+            tonic::Code::InvalidArgument
+        );
         let b = collect(rb);
         let e = b.last().unwrap().as_ref().unwrap_err();
         assert_eq!(e.code(), tonic::Code::Internal);

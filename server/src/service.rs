@@ -11,7 +11,7 @@ use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tonic::metadata::MetadataMap;
 use tonic::{Request, Response, Status};
-use tracing::{info, warn};
+use tracing::{debug, warn};
 use wmunit_proto::v1 as pb;
 use wmunit_proto::v1::world_model_server::WorldModel;
 
@@ -145,7 +145,7 @@ impl WorldModel for WorldModelService {
             }
         };
         let chunks = spec.chunks;
-        info!(
+        debug!(
             rollout = id,
             embodiment = %spec.embodiment,
             chunks,
@@ -218,7 +218,10 @@ mod tests {
         let mut m = MetadataMap::new();
         assert_eq!(grpc_deadline(&m, now), None);
         m.insert("grpc-timeout", "250m".parse().unwrap());
-        assert_eq!(grpc_deadline(&m, now), Some(now + Duration::from_millis(250)));
+        assert_eq!(
+            grpc_deadline(&m, now),
+            Some(now + Duration::from_millis(250))
+        );
         m.insert("grpc-timeout", "3S".parse().unwrap());
         assert_eq!(grpc_deadline(&m, now), Some(now + Duration::from_secs(3)));
         m.insert("grpc-timeout", "x".parse().unwrap());

@@ -1,0 +1,206 @@
+//! A client of the world-model service (`wmunit.v1.WorldModel`), shared by `wmunit rollout`,
+//! `wmunit eval --server` and `wmunit bench serve`.
+
+use std::io::Cursor;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use tonic::transport::{Channel, Endpoint};
+use wmunit_proto::v1 as pb;
+use wmunit_proto::v1::world_model_client::WorldModelClient;
+use wmunit_server::convert::decode_frames;
+use wmunit_video::Frame;
+
+/// A connection to a server and the model it serves.
+#[derive(Clone)]
+pub struct Remote {
+    pub client: WorldModelClient<Channel>,
+    pub info: pb::ModelInfo,
+}
+
+/// What to roll out: the observation, the embodiment and its raw state and actions.
+#[derive(Debug, Clone)]
+pub struct RolloutInput {
+    pub observation: Observation,
+    /// Name, numeric id, or a unique suffix of a name (`humanoid` for `tabletop_humanoid`).
+    pub embodiment: String,
+    /// `[state_dim]`, or `[chunks, state_dim]`.
+    pub state: Vec<f32>,
+    /// `[chunks * horizon, action_dim]` rows, row-major.
+    pub actions: Vec<f32>,
+    pub chunks: usize,
+    pub steps: Option<u32>,
+    pub guidance: Option<f32>,
+    pub seed: u64,
+    pub raw_frames: bool,
+}
+
+/// The first frame, as a file's bytes (sent as they are; the server decodes them) or pixels.
+#[derive(Debug, Clone)]
+pub enum Observation {
+    Encoded(Vec<u8>),
+    Frame(Frame),
+}
+
+impl Observation {
+    fn to_pb(&self) -> pb::Image {
+        pb::Image {
+            data: Some(match self {
+                Observation::Encoded(b) => pb::image::Data::Encoded(b.clone()),
+                Observation::Frame(f) => pb::image::Data::Raw(pb::RawImage {
+                    height: f.height(),
+                    width: f.width(),
+                    rgb8: f.as_raw().clone(),
+                }),
+            }),
+        }
+    }
+
+    /// The pixels (decodes encoded bytes).
+    pub fn frame(&self) -> anyhow::Result<Frame> {
+        match self {
+            Observation::Frame(f) => Ok(f.clone()),
+            Observation::Encoded(b) => Ok(image::ImageReader::new(Cursor::new(b))
+                .with_guessed_format()?
+                .decode()
+                .context("cannot decode the observation image")?
+                .to_rgb8()),
+        }
+    }
+}
+
+/// A streamed chunk, decoded.
+pub struct Chunk {
+    pub index: usize,
+    pub total: usize,
+    pub frames: Vec<Frame>,
+    pub timing: pb::ChunkTiming,
+}
+
+impl Remote {
+    /// Connects to `url` (`http://host:port`) and asks for the model's info.
+    pub async fn connect(url: &str) -> anyhow::Result<Remote> {
+        let endpoint = Endpoint::from_shared(url.to_string())
+            .with_context(|| format!("`{url}` is not a server URL (expected http://host:port)"))?
+            .connect_timeout(Duration::from_secs(10));
+        let channel = endpoint
+            .connect()
+            .await
+            .with_context(|| format!("cannot connect to the world-model server at {url}"))?;
+        let mut client = WorldModelClient::new(channel)
+            .max_decoding_message_size(256 << 20)
+            .max_encoding_message_size(256 << 20);
+        let info = client
+            .get_model_info(pb::GetModelInfoRequest {})
+            .await
+            .map_err(|s| status_error(url, &s))?
+            .into_inner();
+        Ok(Remote { client, info })
+    }
+
+    /// The embodiment the user named: exact name, numeric id, or unique name suffix.
+    pub fn embodiment(&self, name: &str) -> anyhow::Result<&pb::EmbodimentInfo> {
+        let es = &self.info.embodiments;
+        if let Some(e) = es.iter().find(|e| e.name == name) {
+            return Ok(e);
+        }
+        if let Ok(id) = name.parse::<u32>()
+            && let Some(e) = es.iter().find(|e| e.id == id)
+        {
+            return Ok(e);
+        }
+        let suffix = format!("_{name}");
+        let matches: Vec<_> = es.iter().filter(|e| e.name.ends_with(&suffix)).collect();
+        match matches.as_slice() {
+            [e] => Ok(e),
+            _ => bail!(
+                "embodiment `{name}`: the server's model serves {}",
+                es.iter()
+                    .map(|e| format!("`{}` (id {})", e.name, e.id))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }
+    }
+
+    /// The request for `input`.
+    pub fn request(&self, input: &RolloutInput) -> anyhow::Result<pb::RolloutRequest> {
+        let e = self.embodiment(&input.embodiment)?;
+        let horizon = self.info.horizon;
+        Ok(pb::RolloutRequest {
+            observation: Some(input.observation.to_pb()),
+            embodiment: Some(pb::rollout_request::Embodiment::EmbodimentName(
+                e.name.clone(),
+            )),
+            state: input.state.clone(),
+            actions: Some(pb::FloatTensor {
+                shape: vec![
+                    u32::try_from(input.chunks).unwrap_or(u32::MAX),
+                    horizon,
+                    e.action_dim,
+                ],
+                data: input.actions.clone(),
+            }),
+            chunks: u32::try_from(input.chunks).unwrap_or(u32::MAX),
+            steps: input.steps,
+            guidance: input.guidance,
+            seed: input.seed,
+            cond_mode: pb::CondMode::Unspecified as i32,
+            frame_encoding: if input.raw_frames {
+                pb::FrameEncoding::RawRgb8
+            } else {
+                pb::FrameEncoding::Png
+            } as i32,
+        })
+    }
+
+    /// Runs one rollout, calling `on_chunk` as each chunk arrives; returns the generated frames
+    /// (without the observation).
+    pub async fn rollout(
+        &mut self,
+        request: pb::RolloutRequest,
+        mut on_chunk: impl FnMut(&Chunk),
+    ) -> anyhow::Result<Vec<Frame>> {
+        let total = request.chunks as usize;
+        let mut stream = self
+            .client
+            .rollout(request)
+            .await
+            .map_err(|s| anyhow::anyhow!("rollout refused: {}", describe(&s)))?
+            .into_inner();
+        let mut frames = Vec::new();
+        let mut next = 0usize;
+        while let Some(chunk) = stream
+            .message()
+            .await
+            .map_err(|s| anyhow::anyhow!("rollout failed at chunk {next}: {}", describe(&s)))?
+        {
+            if chunk.index as usize != next {
+                bail!("the server sent chunk {} where {next} was due", chunk.index);
+            }
+            let decoded = decode_frames(&chunk).map_err(anyhow::Error::msg)?;
+            let c = Chunk {
+                index: next,
+                total: chunk.chunks_total as usize,
+                frames: decoded,
+                timing: chunk.timing.unwrap_or_default(),
+            };
+            on_chunk(&c);
+            frames.extend(c.frames);
+            next += 1;
+        }
+        if next != total {
+            bail!("the stream ended after {next} of {total} chunks");
+        }
+        Ok(frames)
+    }
+}
+
+/// `CODE: message` of a gRPC status.
+pub fn describe(s: &tonic::Status) -> String {
+    format!("{:?}: {}", s.code(), s.message())
+}
+
+fn status_error(url: &str, s: &tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{url}: GetModelInfo failed: {}", describe(s))
+}

@@ -1,0 +1,263 @@
+//! `wmunit rollout`: one rollout through a running server, written as a video.
+//!
+//! ```sh
+//! wmunit rollout --server http://127.0.0.1:50051 --obs frame.png --actions episode.parquet \
+//!     --embodiment humanoid --out out.mp4
+//! ```
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use wmunit_data::lerobot::{ACTION, STATE, Table};
+use wmunit_video::{Frame, Video, VideoFormat};
+
+use crate::remote::{Observation, Remote, RolloutInput};
+
+#[derive(Args)]
+pub struct RolloutArgs {
+    /// Server URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// The first frame: a PNG/JPEG (sent as it is), or a video whose first frame is used.
+    #[arg(long)]
+    obs: PathBuf,
+    /// Actions: a LeRobot episode table (`episode_000000.parquet`, columns
+    /// `observation.state` and `action`) or a JSON file `{"state": [...], "actions": [[...], ...]}`.
+    #[arg(long)]
+    actions: PathBuf,
+    /// Embodiment: name, id, or unique suffix (`humanoid` for `tabletop_humanoid`).
+    #[arg(long)]
+    embodiment: String,
+    /// Output: `.mp4`, `.gif`, `.png` (frames side by side in one strip) or a folder (PNG frames).
+    /// The observation is frame 0.
+    #[arg(long)]
+    out: PathBuf,
+    /// Chunks to generate (default: as many whole chunks as the actions hold, at most the
+    /// server's limit).
+    #[arg(long)]
+    chunks: Option<usize>,
+    /// First row of the episode table to take the state and actions from.
+    #[arg(long, default_value_t = 0)]
+    start: usize,
+    /// Sampler steps per chunk (default: the checkpoint's).
+    #[arg(long)]
+    steps: Option<u32>,
+    /// Classifier-free guidance (default: the checkpoint's).
+    #[arg(long)]
+    guidance: Option<f32>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Ask for raw RGB8 frames instead of PNG (bigger messages, no encoding work).
+    #[arg(long)]
+    raw_frames: bool,
+}
+
+/// State `[state_dim]` and action rows `[rows, action_dim]` read from a file.
+pub struct ActionFile {
+    pub state_dim: usize,
+    /// Every row's state.
+    pub states: Vec<f32>,
+    pub action_dim: usize,
+    pub actions: Vec<f32>,
+}
+
+impl ActionFile {
+    pub fn rows(&self) -> usize {
+        self.actions.len() / self.action_dim.max(1)
+    }
+
+    pub fn read(path: &Path) -> anyhow::Result<ActionFile> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("parquet") => {
+                let table = Table::read(path)?;
+                let (state_dim, states) = table.floats(path, STATE)?;
+                let (action_dim, actions) = table.floats(path, ACTION)?;
+                Ok(ActionFile {
+                    state_dim,
+                    states: states.to_vec(),
+                    action_dim,
+                    actions: actions.to_vec(),
+                })
+            }
+            Some("json") => {
+                #[derive(serde::Deserialize)]
+                struct Json {
+                    state: Vec<f32>,
+                    actions: Vec<Vec<f32>>,
+                }
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("cannot read {}", path.display()))?;
+                let j: Json = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "{}: expected {{\"state\": [numbers], \"actions\": [[numbers], ...]}}",
+                        path.display()
+                    )
+                })?;
+                let action_dim = j.actions.first().map_or(0, Vec::len);
+                if action_dim == 0 {
+                    bail!("{}: `actions` holds no rows", path.display());
+                }
+                if let Some(i) = j.actions.iter().position(|r| r.len() != action_dim) {
+                    bail!(
+                        "{}: actions row {i} has {} values, row 0 has {action_dim}",
+                        path.display(),
+                        j.actions[i].len()
+                    );
+                }
+                Ok(ActionFile {
+                    state_dim: j.state.len(),
+                    states: j.state,
+                    action_dim,
+                    actions: j.actions.concat(),
+                })
+            }
+            _ => bail!(
+                "{}: expected a LeRobot episode table (.parquet) or a JSON file (.json)",
+                path.display()
+            ),
+        }
+    }
+}
+
+/// The observation file as the server should receive it.
+pub fn read_observation(path: &Path) -> anyhow::Result<Observation> {
+    match VideoFormat::of(path) {
+        Some(VideoFormat::Image) => Ok(Observation::Encoded(
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?,
+        )),
+        _ => {
+            let video = wmunit_video::read_video(path)?;
+            let first = video
+                .frames()
+                .first()
+                .cloned()
+                .with_context(|| format!("{}: no frames", path.display()))?;
+            Ok(Observation::Frame(first))
+        }
+    }
+}
+
+/// Writes `frames` to `out` by its extension (`.png`: one horizontal strip).
+pub fn write_frames(out: &Path, frames: Vec<Frame>, fps: f64) -> anyhow::Result<()> {
+    let is_png = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if is_png {
+        let (w, h) = frames.first().map_or((0, 0), |f| f.dimensions());
+        let mut strip = Frame::new(w * frames.len() as u32, h);
+        for (i, f) in frames.iter().enumerate() {
+            image::imageops::replace(&mut strip, f, i64::from(w) * i as i64, 0);
+        }
+        let mut bytes = Vec::new();
+        strip
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .context("cannot encode the PNG strip")?;
+        return crate::write_atomic(out, &bytes);
+    }
+    let video = Video::new(frames, fps).map_err(anyhow::Error::msg)?;
+    wmunit_video::write_video(out, &video)?;
+    Ok(())
+}
+
+pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(run_async(args))
+}
+
+async fn run_async(args: RolloutArgs) -> anyhow::Result<()> {
+    let observation = read_observation(&args.obs)?;
+    let file = ActionFile::read(&args.actions)?;
+    let mut remote = Remote::connect(&args.server).await?;
+    let info = remote.info.clone();
+    let e = remote.embodiment(&args.embodiment)?.clone();
+    if file.action_dim != e.action_dim as usize || file.state_dim != e.state_dim as usize {
+        bail!(
+            "{}: {} state and {} action values per row, but `{}` has {} and {}",
+            args.actions.display(),
+            file.state_dim,
+            file.action_dim,
+            e.name,
+            e.state_dim,
+            e.action_dim
+        );
+    }
+    let horizon = info.horizon as usize;
+    let rows = file.rows().saturating_sub(args.start);
+    let chunks = match args.chunks {
+        Some(c) => c,
+        None => (rows / horizon.max(1)).min(info.max_chunks as usize),
+    };
+    if chunks == 0 || chunks * horizon > rows {
+        bail!(
+            "{}: {rows} action rows from row {}, need {} for {} chunk(s) of {horizon}",
+            args.actions.display(),
+            args.start,
+            chunks.max(1) * horizon,
+            chunks.max(1)
+        );
+    }
+    let a0 = args.start * file.action_dim;
+    let s0 = args
+        .start
+        .min(file.states.len() / file.state_dim.max(1) - 1)
+        * file.state_dim;
+    let input = RolloutInput {
+        observation: observation.clone(),
+        embodiment: e.name.clone(),
+        state: file.states[s0..s0 + file.state_dim].to_vec(),
+        actions: file.actions[a0..a0 + chunks * horizon * file.action_dim].to_vec(),
+        chunks,
+        steps: args.steps,
+        guidance: args.guidance,
+        seed: args.seed,
+        raw_frames: args.raw_frames,
+    };
+    let request = remote.request(&input)?;
+    let bar = ProgressBar::with_draw_target(Some(chunks as u64), ProgressDrawTarget::stderr());
+    let tty = std::io::stderr().is_terminal();
+    if !tty {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} chunk {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let generated = remote
+        .rollout(request, |c| {
+            let msg = format!(
+                "({:.0} ms since request, batch of {})",
+                c.timing.since_request_ms, c.timing.batch_size
+            );
+            if tty {
+                bar.set_position(c.index as u64 + 1);
+                bar.set_message(msg);
+            } else {
+                eprintln!("chunk {}/{} {msg}", c.index + 1, c.total);
+            }
+        })
+        .await?;
+    bar.finish_and_clear();
+    let mut frames = vec![observation.frame()?];
+    frames.extend(generated);
+    let n = frames.len();
+    write_frames(&args.out, frames, info.fps)?;
+    eprintln!(
+        "wrote {} ({n} frames: the observation and {chunks} chunk(s) of {})",
+        args.out.display(),
+        info.frames_per_chunk
+    );
+    Ok(())
+}

@@ -1,0 +1,149 @@
+//! `wmunit serve`: the world-model gRPC service on a checkpoint.
+//!
+//! ```sh
+//! wmunit serve --checkpoint ckpt/wm --addr 127.0.0.1:50051 [--max-batch 8] [--max-queue 32]
+//! ```
+//!
+//! Stops on SIGTERM or ctrl-c: new rollouts are refused (UNAVAILABLE), running ones finish within
+//! `--shutdown-grace-s`, the rest end with UNAVAILABLE.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use burn::tensor::Device;
+use clap::Args;
+use tracing::info;
+use wmunit_model::wm::WorldModel;
+use wmunit_server::{Limits, ServerConfig};
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// World-model checkpoint directory (config.json, model.safetensors, normalizers.json, ...).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Address to listen on (port 0 picks a free one).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: SocketAddr,
+    /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Rollouts advanced together in one forward pass.
+    #[arg(long, default_value_t = 8)]
+    max_batch: usize,
+    /// Rollouts waiting for a batch slot before new ones get RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 32)]
+    max_queue: usize,
+    /// Largest accepted request message, in MiB.
+    #[arg(long, default_value_t = 4)]
+    max_message_mib: usize,
+    /// Most chunks per rollout (capped by the checkpoint's own limit).
+    #[arg(long, default_value_t = 64)]
+    max_chunks: usize,
+    /// Most sampler steps per chunk a request may ask for.
+    #[arg(long, default_value_t = 256)]
+    max_steps: usize,
+    /// Chunks buffered per stream for clients that read slowly.
+    #[arg(long, default_value_t = 4)]
+    stream_buffer: usize,
+    /// Seconds in-flight rollouts may run on after SIGTERM/ctrl-c before they are cancelled.
+    #[arg(long, default_value_t = 30.0)]
+    shutdown_grace_s: f64,
+}
+
+/// The burn device named on the command line.
+pub fn device(name: &str) -> anyhow::Result<Device> {
+    match name {
+        "cpu" | "flex" => Ok(Device::flex()),
+        "wgpu" | "gpu" => {
+            #[cfg(feature = "wgpu")]
+            {
+                Ok(Device::default())
+            }
+            #[cfg(not(feature = "wgpu"))]
+            {
+                bail!(
+                    "--device wgpu: this wmunit was built without the `wgpu` feature (cargo build -p wmunit-cli --features wgpu)"
+                )
+            }
+        }
+        other => bail!("--device `{other}`: expected cpu or wgpu"),
+    }
+}
+
+pub fn load_model(checkpoint: &Path, device_name: &str) -> anyhow::Result<WorldModel> {
+    let device = device(device_name)?;
+    WorldModel::load(checkpoint, &device)
+        .with_context(|| format!("cannot load the world model from {}", checkpoint.display()))
+}
+
+/// Resolves on SIGTERM or ctrl-c.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => info!("ctrl-c received"),
+        () = term => info!("SIGTERM received"),
+    }
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    if args.max_batch == 0 {
+        bail!("--max-batch must be at least 1");
+    }
+    if !(args.shutdown_grace_s.is_finite() && args.shutdown_grace_s >= 0.0) {
+        bail!("--shutdown-grace-s must be a non-negative number of seconds");
+    }
+    let model = load_model(&args.checkpoint, &args.device)?;
+    let i = model.info();
+    info!(
+        checkpoint = %args.checkpoint.display(),
+        size = %format!("{}x{}", i.width, i.height),
+        horizon = i.horizon,
+        cond = %i.cond_mode,
+        embodiments = i.embodiments.len(),
+        device = %i.device,
+        "world model loaded"
+    );
+    let config = ServerConfig {
+        max_batch: args.max_batch,
+        max_queue: args.max_queue,
+        max_message_bytes: args.max_message_mib.max(1) << 20,
+        stream_buffer: args.stream_buffer.max(1),
+        limits: Limits {
+            max_chunks: args.max_chunks.max(1),
+            max_steps: args.max_steps.max(1),
+            ..Limits::default()
+        },
+        shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.addr)
+            .await
+            .with_context(|| format!("cannot listen on {}", args.addr))?;
+        let addr = listener.local_addr()?;
+        info!(%addr, max_batch = config.max_batch, max_queue = config.max_queue, "serving wmunit.v1.WorldModel");
+        // Scripts read this line to find the port when --addr has port 0.
+        eprintln!("listening on {addr}");
+        wmunit_server::serve(model, config, listener, shutdown_signal()).await?;
+        Ok(())
+    })
+}
