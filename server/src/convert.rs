@@ -175,9 +175,9 @@ pub fn decode_image(image: Option<&pb::Image>, info: &EngineInfo) -> Result<Fram
                         ));
                     }
                 }
+                // Reading the header allocates nothing; decoding happens only at the model's size,
+                // so this bounds the memory any image can take.
                 let mut limits = image::Limits::default();
-                limits.max_image_width = Some(to_u32(w));
-                limits.max_image_height = Some(to_u32(h));
                 limits.max_alloc = Some((w * h * 16) as u64 + (1 << 20));
                 r.limits(limits);
                 Ok(r)

@@ -14,6 +14,7 @@
 pub mod convert;
 pub mod engine;
 pub mod fake;
+pub mod layers;
 pub mod metrics;
 pub mod scheduler;
 pub mod service;
@@ -133,8 +134,12 @@ pub async fn serve<E: Engine>(
     let reflection_v1alpha = reflection().build_v1alpha()?;
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let max_message_bytes = config.max_message_bytes;
     let server = tonic::transport::Server::builder()
         .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
+        .layer(tower::util::MapResponseLayer::new(move |res| {
+            layers::oversize_is_invalid_argument(res, max_message_bytes)
+        }))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
