@@ -1,0 +1,156 @@
+"""Drives a running wmunit server from Python grpcio, with stubs generated from the .proto by
+grpcio-tools at run time, plus the standard health and reflection clients.
+
+    python tests/python/grpc_client_test.py --server 127.0.0.1:50051 --proto-dir proto
+
+Exits non-zero on the first failed check; prints one line per check and a final
+"N passed, 0 failed" line.
+"""
+
+import argparse
+import importlib
+import sys
+import tempfile
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
+    ProtoReflectionDescriptorDatabase,
+)
+from grpc_tools import protoc
+
+PASSED = []
+
+
+def check(name, cond, detail=""):
+    if not cond:
+        print(f"FAILED: {name} {detail}", flush=True)
+        sys.exit(1)
+    PASSED.append(name)
+    print(f"ok: {name}", flush=True)
+
+
+def generate_stubs(proto_dir, out_dir):
+    import grpc_tools
+
+    include = grpc_tools.__path__[0] + "/_proto"
+    rc = protoc.main(
+        [
+            "protoc",
+            f"-I{proto_dir}",
+            f"-I{include}",
+            f"--python_out={out_dir}",
+            f"--grpc_python_out={out_dir}",
+            "wmunit/v1/world_model.proto",
+        ]
+    )
+    if rc != 0:
+        raise SystemExit(f"grpcio-tools could not compile the proto (exit {rc})")
+    sys.path.insert(0, out_dir)
+    return (
+        importlib.import_module("wmunit.v1.world_model_pb2"),
+        importlib.import_module("wmunit.v1.world_model_pb2_grpc"),
+    )
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--server", required=True, help="host:port")
+    ap.add_argument("--proto-dir", required=True)
+    args = ap.parse_args()
+
+    channel = grpc.insecure_channel(args.server)
+    grpc.channel_ready_future(channel).result(timeout=30)
+
+    # Health: the standard service, for the whole server and for ours.
+    health = health_pb2_grpc.HealthStub(channel)
+    for service in ["", "wmunit.v1.WorldModel"]:
+        r = health.Check(health_pb2.HealthCheckRequest(service=service), timeout=10)
+        check(f"health `{service}` SERVING", r.status == health_pb2.HealthCheckResponse.SERVING)
+
+    # Reflection (v1alpha, what grpcio's client speaks): services and a method, no .proto needed.
+    db = ProtoReflectionDescriptorDatabase(channel)
+    services = db.get_services()
+    check("reflection lists wmunit.v1.WorldModel", "wmunit.v1.WorldModel" in services, str(services))
+    fd = db.FindFileContainingSymbol("wmunit.v1.WorldModel")
+    check("reflection serves world_model.proto", fd.name == "wmunit/v1/world_model.proto", fd.name)
+
+    with tempfile.TemporaryDirectory() as out:
+        pb, pb_grpc = generate_stubs(args.proto_dir, out)
+        stub = pb_grpc.WorldModelStub(channel)
+
+        info = stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=10)
+        check("GetModelInfo", info.width > 0 and info.height > 0 and len(info.embodiments) > 0)
+        e = info.embodiments[0]
+
+        def request(chunks, seed):
+            n = chunks * info.horizon * e.action_dim
+            return pb.RolloutRequest(
+                observation=pb.Image(
+                    raw=pb.RawImage(
+                        height=info.height,
+                        width=info.width,
+                        rgb8=bytes((i * 7) % 256 for i in range(info.width * info.height * 3)),
+                    )
+                ),
+                embodiment_name=e.name,
+                state=[0.0] * e.state_dim,
+                actions=pb.FloatTensor(
+                    shape=[chunks, info.horizon, e.action_dim],
+                    data=[0.01 * (i % 13) for i in range(n)],
+                ),
+                chunks=chunks,
+                steps=1,
+                seed=seed,
+                frame_encoding=pb.FRAME_ENCODING_RAW_RGB8,
+            )
+
+        chunks = list(stub.Rollout(request(2, 5), timeout=60))
+        check("Rollout streams 2 chunks", len(chunks) == 2, str(len(chunks)))
+        check("chunks in order", [c.index for c in chunks] == [0, 1])
+        frame_bytes = info.width * info.height * 3
+        check(
+            "frames are raw RGB8 of the model's size",
+            all(len(f) == frame_bytes for c in chunks for f in c.frames)
+            and all(len(c.frames) == info.frames_per_chunk for c in chunks),
+        )
+        again = list(stub.Rollout(request(2, 5), timeout=60))
+        check(
+            "same seed, same frames",
+            [list(c.frames) for c in again] == [list(c.frames) for c in chunks],
+        )
+
+        try:
+            list(stub.Rollout(request(0, 5), timeout=30))
+            check("chunks = 0 refused", False, "was accepted")
+        except grpc.RpcError as err:
+            check(
+                "chunks = 0 is INVALID_ARGUMENT naming the field",
+                err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("chunks"),
+                f"{err.code()} {err.details()}",
+            )
+
+        enc = stub.EncodeActions(
+            pb.EncodeActionsRequest(
+                embodiment_id=e.id,
+                state=[0.0] * e.state_dim,
+                actions=pb.FloatTensor(
+                    shape=[info.horizon, e.action_dim], data=[0.02] * (info.horizon * e.action_dim)
+                ),
+            ),
+            timeout=30,
+        )
+        check(
+            "EncodeActions shapes",
+            list(enc.features.shape) == [info.unit_queries, info.unit_dim]
+            and list(enc.indices.shape) == [info.unit_queries, info.code_levels],
+        )
+
+        m = stub.GetMetrics(pb.GetMetricsRequest(), timeout=10)
+        check("GetMetrics counts the rollouts", m.rollouts_completed >= 2, str(m.rollouts_completed))
+
+    print(f"grpcio: {len(PASSED)} passed, 0 failed", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+#![allow(clippy::unwrap_used)]
+//! The server driven by a client nobody here wrote: Python grpcio with stubs generated from
+//! `proto/` by grpcio-tools, plus grpcio's health and reflection clients
+//! (`tests/python/grpc_client_test.py`).
+//!
+//! Needs a Python with `tests/python/requirements.txt` installed: `$WMUNIT_PYTHON`, else
+//! `python3`. Where it is missing the test is skipped with a message, unless
+//! `WMUNIT_REQUIRE_PYTHON_GRPC=1` (set by `.ci/run`, which installs it), where it fails.
+
+mod serve_support;
+
+use std::path::Path;
+use std::process::Command;
+
+use serve_support::TestServer;
+use wmunit_server::ServerConfig;
+
+fn python() -> String {
+    std::env::var("WMUNIT_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+fn python_has_grpc(python: &str) -> Result<(), String> {
+    match Command::new(python)
+        .args([
+            "-c",
+            "import grpc, grpc_tools, grpc_health, grpc_reflection",
+        ])
+        .output()
+    {
+        Ok(o) if o.status.success() => Ok(()),
+        Ok(o) => Err(String::from_utf8_lossy(&o.stderr)
+            .lines()
+            .last()
+            .unwrap_or("import failed")
+            .to_string()),
+        Err(e) => Err(format!("cannot run `{python}`: {e}")),
+    }
+}
+
+#[test]
+fn python_grpcio_client_drives_the_server() {
+    let py = python();
+    if let Err(why) = python_has_grpc(&py) {
+        let msg = format!(
+            "Python grpcio client not available ({why}); install it with \
+             `python3 -m venv .venv && .venv/bin/pip install -r tests/python/requirements.txt` \
+             and set WMUNIT_PYTHON=.venv/bin/python"
+        );
+        assert!(
+            std::env::var("WMUNIT_REQUIRE_PYTHON_GRPC").as_deref() != Ok("1"),
+            "{msg}"
+        );
+        eprintln!("SKIPPED python_grpcio_client_drives_the_server: {msg}");
+        return;
+    }
+    let s = TestServer::start(ServerConfig::default());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new(&py)
+        .arg(root.join("tests/python/grpc_client_test.py"))
+        .args(["--server", &s.url.trim_start_matches("http://").to_string()])
+        .arg("--proto-dir")
+        .arg(root.join("proto"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "the Python client failed:\n{stdout}\n{stderr}"
+    );
+    assert!(stdout.contains("passed, 0 failed"), "{stdout}");
+    eprintln!("{stdout}");
+    s.shutdown();
+}
