@@ -57,7 +57,7 @@ fn python_grpcio_client_drives_the_server() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let out = Command::new(&py)
         .arg(root.join("tests/python/grpc_client_test.py"))
-        .args(["--server", &s.url.trim_start_matches("http://").to_string()])
+        .args(["--server", s.url.trim_start_matches("http://")])
         .arg("--proto-dir")
         .arg(root.join("proto"))
         .output()
