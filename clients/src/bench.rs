@@ -23,6 +23,8 @@ pub enum BenchCommand {
     /// The gRPC service under load: N concurrent clients against an in-process server, at
     /// several --max-batch values.
     Serve(crate::bench_serve::ServeBenchArgs),
+    /// World-model rollout speed on the CPU backend (and quality against sampler steps).
+    Rollout(crate::bench_rollout::RolloutBenchArgs),
 }
 
 #[derive(Args)]
@@ -145,6 +147,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Metrics(args) => args,
         BenchCommand::Tabletop(args) => return crate::bench_tabletop::run(args),
         BenchCommand::Serve(args) => return crate::bench_serve::run(args),
+        BenchCommand::Rollout(args) => return crate::bench_rollout::run(args),
     };
     let (a, b) = frames();
     let device = wmunit_metrics::default_device();

@@ -2,6 +2,7 @@
 //! parses and dispatches, so tests can run the real commands in-process.
 
 mod bench;
+mod bench_rollout;
 mod bench_serve;
 mod bench_tabletop;
 mod data;

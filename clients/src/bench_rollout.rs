@@ -1,0 +1,260 @@
+//! `wmunit bench rollout`: speed of the world model on the CPU backend — time to the first chunk,
+//! generated frames per second over a K-chunk rollout, peak memory, and the DiT forward's
+//! achieved GFLOP/s (from its counted multiply-accumulates) against a stated machine peak.
+//! `--sweep` also scores rollouts of held-out episodes at several sampler step counts.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::Args;
+use serde::Serialize;
+use wmunit_data::tabletop::{Config, Kind, Split, generate};
+use wmunit_metrics::epe::epe_video;
+use wmunit_metrics::psnr::psnr_frame;
+use wmunit_model::unit::alexnet::weights_dir;
+use wmunit_model::wm::rollout::frame_times;
+use wmunit_model::wm::{DitCondition, RolloutSpec, WorldModel};
+use wmunit_video::Video;
+
+#[derive(Args)]
+pub struct RolloutBenchArgs {
+    /// World-model checkpoint (default: the shipped `weights/wm-unit-tabletop`).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 10)]
+    chunks: usize,
+    /// Timed repeats of the whole rollout (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// The machine's peak GFLOP/s the DiT's rate is compared with.
+    #[arg(long, default_value_t = 400.0)]
+    peak_gflops: f64,
+    /// Also score held-out rollouts at these sampler step counts (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    sweep: Vec<usize>,
+    /// Held-out episodes per sweep point.
+    #[arg(long, default_value_t = 8)]
+    sweep_episodes: usize,
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct SweepRow {
+    steps: usize,
+    rollouts: usize,
+    psnr_db: f64,
+    flow_epe_px: f64,
+    seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    checkpoint: String,
+    steps: usize,
+    chunks: usize,
+    frames_per_chunk: usize,
+    first_chunk_s: f64,
+    rollout_s: f64,
+    frames_per_s: f64,
+    realtime_factor: f64,
+    dit_forward_ms: f64,
+    dit_gflops: f64,
+    dit_fraction_of_peak: f64,
+    peak_rss_mib: f64,
+    sweep: Vec<SweepRow>,
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+fn held_out_spec(
+    wm: &WorldModel,
+    index: usize,
+    kind: Kind,
+    chunks: usize,
+    steps: Option<usize>,
+) -> Option<(RolloutSpec, Vec<wmunit_video::Frame>)> {
+    let info = wm.info();
+    let config = Config {
+        height: info.height as u32,
+        width: info.width as u32,
+        ..Config::default()
+    };
+    let ep = generate(0, Split::Test, index, kind, &config);
+    let (hz, dim) = (info.horizon, kind.dim());
+    let chunks = chunks.min((ep.frames.len() - 1) / hz);
+    if chunks == 0 {
+        return None;
+    }
+    let state = (0..chunks)
+        .flat_map(|c| ep.states[c * hz * dim..(c * hz + 1) * dim].to_vec())
+        .collect();
+    let truth = ep.frames[1..=chunks * hz].to_vec();
+    Some((
+        RolloutSpec {
+            observation: ep.frames[0].clone(),
+            embodiment: kind.embodiment().into(),
+            state,
+            actions: ep.actions[..chunks * hz * dim].to_vec(),
+            chunks,
+            steps,
+            guidance: None,
+            seed: index as u64,
+        },
+        truth,
+    ))
+}
+
+pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
+    let dir = args
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| weights_dir().join("wm-unit-tabletop"));
+    let device = Device::flex();
+    let wm = WorldModel::load(&dir, &device)
+        .with_context(|| format!("cannot load {}", dir.display()))?;
+    let info = wm.info().clone();
+    // Episode 0 may be shorter than K chunks: use the first one that is long enough.
+    let (spec, _) = (0..200)
+        .find_map(|i| {
+            held_out_spec(&wm, i, Kind::Humanoid, args.chunks, None)
+                .filter(|(s, _)| s.chunks == args.chunks)
+        })
+        .context("no held-out episode is long enough")?;
+
+    let _ = wm.rollout(vec![spec.clone()], |_, _, _| {})?; // warm-up
+    let mut first = Vec::new();
+    let mut total = Vec::new();
+    for _ in 0..args.repeats.max(1) {
+        let t0 = Instant::now();
+        let mut t_first = None;
+        wm.rollout(vec![spec.clone()], |_, c, _| {
+            if c == 0 {
+                t_first = Some(t0.elapsed().as_secs_f64());
+            }
+        })?;
+        total.push(t0.elapsed().as_secs_f64());
+        first.push(t_first.unwrap_or(f64::NAN));
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (first_chunk_s, rollout_s) = (median(&mut first), median(&mut total));
+    let frames = (args.chunks * info.horizon) as f64;
+
+    // The DiT alone: one forward at the batch a guided or unguided sampler step uses.
+    let rows = if info.default_guidance != 1.0 { 2 } else { 1 };
+    let (c, h, w) = wm.latent_shape();
+    let t = info.horizon + 1;
+    let x = Tensor::<5>::random([rows, t, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let tau = frame_times(&vec![0.5; rows], info.horizon, &device);
+    let cfg = &wm.config.dit;
+    let cond = DitCondition {
+        context: (cfg.context_dim > 0)
+            .then(|| Tensor::zeros([rows, info.unit_queries, cfg.context_dim], &device)),
+        per_frame: (cfg.frame_cond_dim > 0)
+            .then(|| Tensor::zeros([rows, t, cfg.frame_cond_dim], &device)),
+    };
+    let forward = || {
+        let _ = wm.dit.forward(x.clone(), tau.clone(), &cond).into_data();
+    };
+    forward();
+    let mut times = Vec::new();
+    for _ in 0..20 {
+        let t0 = Instant::now();
+        forward();
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    let dit_s = median(&mut times);
+    let macs = cfg.forward_macs(rows, t, h, w, info.unit_queries);
+    let gflops = 2.0 * macs as f64 / dit_s / 1e9;
+
+    let mut sweep = Vec::new();
+    for &steps in &args.sweep {
+        let t0 = Instant::now();
+        let pairs: Vec<_> = (0..args.sweep_episodes)
+            .filter_map(|i| held_out_spec(&wm, i, Kind::Humanoid, args.chunks, Some(steps)))
+            .collect();
+        let (specs, truths): (Vec<_>, Vec<_>) = pairs.into_iter().unzip();
+        let videos = wm.rollout(specs, |_, _, _| {})?;
+        let (mut psnr, mut epe, mut n) = (0.0, 0.0, 0usize);
+        for (v, gt) in videos.iter().zip(&truths) {
+            for (a, b) in v.iter().zip(gt) {
+                psnr += psnr_frame(a, b).min(100.0) / v.len() as f64;
+            }
+            let video = |f: &[wmunit_video::Frame]| {
+                Video::new(f.to_vec(), info.fps).map_err(anyhow::Error::msg)
+            };
+            epe += epe_video(&video(v)?, &video(gt)?)?;
+            n += 1;
+        }
+        sweep.push(SweepRow {
+            steps,
+            rollouts: n,
+            psnr_db: psnr / n.max(1) as f64,
+            flow_epe_px: epe / n.max(1) as f64,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+    }
+
+    let report = Report {
+        checkpoint: dir.display().to_string(),
+        steps: info.default_steps,
+        chunks: args.chunks,
+        frames_per_chunk: info.horizon,
+        first_chunk_s,
+        rollout_s,
+        frames_per_s: frames / rollout_s,
+        realtime_factor: frames / rollout_s / info.fps,
+        dit_forward_ms: dit_s * 1e3,
+        dit_gflops: gflops,
+        dit_fraction_of_peak: gflops / args.peak_gflops,
+        peak_rss_mib: peak_rss_mib(),
+        sweep,
+    };
+    println!(
+        "{} ({} steps, batch 1): first chunk {:.3} s; {} chunks = {} frames in {:.2} s = {:.1} frames/s ({:.1}x real time at {} fps)",
+        report.checkpoint,
+        report.steps,
+        report.first_chunk_s,
+        report.chunks,
+        frames,
+        report.rollout_s,
+        report.frames_per_s,
+        report.realtime_factor,
+        info.fps
+    );
+    println!(
+        "DiT forward ({rows} rows x {t} frames): {:.2} ms, {:.1} GFLOP/s = {:.0}% of {} GFLOP/s; peak RSS {:.0} MiB",
+        report.dit_forward_ms,
+        report.dit_gflops,
+        100.0 * report.dit_fraction_of_peak,
+        args.peak_gflops,
+        report.peak_rss_mib
+    );
+    for r in &report.sweep {
+        println!(
+            "  {:>3} steps: PSNR {:.2} dB, flow EPE {:.3} px over {} rollouts ({:.1} s)",
+            r.steps, r.psnr_db, r.flow_epe_px, r.rollouts, r.seconds
+        );
+    }
+    if let Some(p) = &args.json {
+        crate::write_atomic(
+            p,
+            (serde_json::to_string_pretty(&report)? + "\n").as_bytes(),
+        )?;
+    }
+    Ok(())
+}

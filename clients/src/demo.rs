@@ -1,0 +1,315 @@
+//! `wmunit demo`: the shipped tabletop world model in-process, on held-out episodes made by the
+//! benchmark's generator (no dataset needed). The default demo rolls the humanoid out from its
+//! first frame with its own actions and, next to it, with the *human* performing the same motion
+//! (conditioning through UniT); both are scored against the humanoid's ground-truth video, which is
+//! the exact counterfactual of the human episode. `demo cross-embodiment` compares UniT with raw
+//! actions in both directions.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::tensor::Device;
+use clap::{Args, Subcommand};
+use serde::Serialize;
+use wmunit_data::tabletop::{Config, Kind, Split, generate};
+use wmunit_metrics::epe::epe_video;
+use wmunit_metrics::psnr::psnr_frame;
+use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
+use wmunit_model::unit::alexnet::weights_dir;
+use wmunit_model::wm::{CondMode, RolloutSpec, WorldModel};
+use wmunit_video::{Frame, Video, write_video};
+
+#[derive(Args)]
+pub struct DemoArgs {
+    #[command(subcommand)]
+    command: Option<DemoCommand>,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Subcommand)]
+enum DemoCommand {
+    /// Source-embodiment actions drive the target embodiment's video, through UniT and through raw
+    /// actions, side by side with the ground-truth counterfactual.
+    CrossEmbodiment(CrossArgs),
+}
+
+#[derive(Args, Clone)]
+struct Common {
+    /// World-model checkpoint (default: the shipped `weights/wm-unit-tabletop`).
+    #[arg(long, global = true)]
+    checkpoint: Option<PathBuf>,
+    /// Where the videos and `metrics.json` go.
+    #[arg(long, global = true, default_value = "demo_out")]
+    out: PathBuf,
+    /// Held-out (test split) episode of the benchmark generator.
+    #[arg(long, global = true, default_value_t = 0)]
+    episode: usize,
+    #[arg(long, global = true, default_value_t = 10)]
+    chunks: usize,
+    /// Sampler steps (default: the checkpoint's).
+    #[arg(long, global = true)]
+    steps: Option<usize>,
+    #[arg(long, global = true, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args, Clone)]
+struct CrossArgs {
+    /// Raw-action baseline checkpoint (default: the shipped `weights/wm-raw-tabletop`).
+    #[arg(long)]
+    raw_checkpoint: Option<PathBuf>,
+    /// Source embodiment: `human` or `humanoid`; the target is the other one. Both directions
+    /// run when omitted.
+    #[arg(long)]
+    from: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct Score {
+    panel: String,
+    psnr_db: f64,
+    ssim: f64,
+    flow_epe_px: f64,
+}
+
+fn load(dir: Option<&Path>, default: &str) -> anyhow::Result<WorldModel> {
+    let dir = dir.map_or_else(|| weights_dir().join(default), Path::to_path_buf);
+    WorldModel::load(&dir, &Device::flex())
+        .with_context(|| format!("cannot load the world model at {}", dir.display()))
+}
+
+/// The pair of held-out episodes (same scene, same motion) for both embodiments.
+fn episode_pair(index: usize, size: (usize, usize)) -> [wmunit_data::tabletop::Episode; 2] {
+    let config = Config {
+        height: size.0 as u32,
+        width: size.1 as u32,
+        ..Config::default()
+    };
+    [Kind::Human, Kind::Humanoid].map(|k| generate(0, Split::Test, index, k, &config))
+}
+
+/// A rollout of `model` from `observation` driven by `actor`'s states and actions.
+fn spec(
+    wm: &WorldModel,
+    observation: &Frame,
+    actor: &wmunit_data::tabletop::Episode,
+    chunks: usize,
+    common: &Common,
+) -> anyhow::Result<RolloutSpec> {
+    let hz = wm.info().horizon;
+    let dim = actor.kind.dim();
+    let frames = actor.states.len() / dim;
+    let chunks = chunks.min((frames - 1) / hz);
+    if chunks == 0 {
+        bail!(
+            "episode {} is too short for one chunk of {hz}",
+            common.episode
+        );
+    }
+    let state = (0..chunks)
+        .flat_map(|c| actor.states[c * hz * dim..(c * hz + 1) * dim].to_vec())
+        .collect();
+    Ok(RolloutSpec {
+        observation: observation.clone(),
+        embodiment: actor.kind.embodiment().into(),
+        state,
+        actions: actor.actions[..chunks * hz * dim].to_vec(),
+        chunks,
+        steps: common.steps,
+        guidance: None,
+        seed: common.seed,
+    })
+}
+
+fn score(panel: &str, frames: &[Frame], truth: &[Frame], fps: f64) -> anyhow::Result<Score> {
+    let n = frames.len().min(truth.len());
+    let (mut p, mut s) = (0.0, 0.0);
+    for (a, b) in frames.iter().zip(truth).take(n) {
+        p += psnr_frame(a, b).min(100.0);
+        s += ssim_frame(a, b, SsimVariant::Gaussian)?;
+    }
+    let video = |f: &[Frame]| Video::new(f[..n].to_vec(), fps).map_err(anyhow::Error::msg);
+    Ok(Score {
+        panel: panel.into(),
+        psnr_db: p / n as f64,
+        ssim: s / n as f64,
+        flow_epe_px: epe_video(&video(frames)?, &video(truth)?)?,
+    })
+}
+
+/// Panels side by side, one video.
+fn side_by_side(panels: &[&[Frame]]) -> Vec<Frame> {
+    let n = panels.iter().map(|p| p.len()).min().unwrap_or(0);
+    let (w, h) = panels[0][0].dimensions();
+    (0..n)
+        .map(|i| {
+            let mut f = Frame::new(w * panels.len() as u32 + 2 * (panels.len() as u32 - 1), h);
+            for (k, p) in panels.iter().enumerate() {
+                image::imageops::replace(&mut f, &p[i], i64::from(k as u32 * (w + 2)), 0);
+            }
+            f
+        })
+        .collect()
+}
+
+fn write(out: &Path, name: &str, frames: Vec<Frame>, fps: f64) -> anyhow::Result<()> {
+    let video = Video::new(frames, fps).map_err(anyhow::Error::msg)?;
+    for ext in ["mp4", "gif"] {
+        let path = out.join(format!("{name}.{ext}"));
+        write_video(&path, &video).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_table(title: &str, scores: &[Score]) {
+    println!("{title}");
+    println!(
+        "  {:<34} {:>9} {:>7} {:>9}",
+        "panel", "PSNR dB", "SSIM", "EPE px"
+    );
+    for s in scores {
+        println!(
+            "  {:<34} {:>9.2} {:>7.4} {:>9.3}",
+            s.panel, s.psnr_db, s.ssim, s.flow_epe_px
+        );
+    }
+}
+
+pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&args.common.out)
+        .with_context(|| format!("cannot create {}", args.common.out.display()))?;
+    match &args.command {
+        None => default_demo(&args.common),
+        Some(DemoCommand::CrossEmbodiment(cross)) => cross_embodiment(&args.common, cross),
+    }
+}
+
+fn default_demo(common: &Common) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let wm = load(common.checkpoint.as_deref(), "wm-unit-tabletop")?;
+    let info = wm.info().clone();
+    let [human, humanoid] = episode_pair(common.episode, (info.height, info.width));
+    let obs = &humanoid.frames[0];
+    let own = spec(&wm, obs, &humanoid, common.chunks, common)?;
+    let cross = spec(&wm, obs, &human, own.chunks, common)?;
+    let chunks = own.chunks;
+    println!(
+        "WM-UniT ({} conditioning, {}x{}, {} chunks of {} frames, {} sampler steps): held-out episode {}",
+        info.cond_mode,
+        info.width,
+        info.height,
+        chunks,
+        info.horizon,
+        common.steps.unwrap_or(info.default_steps),
+        common.episode
+    );
+    let t0 = Instant::now();
+    let videos = wm.rollout(vec![own, cross], |r, c, _| {
+        if r == 0 {
+            eprintln!(
+                "  chunk {}/{chunks} at {:.1} s",
+                c + 1,
+                t0.elapsed().as_secs_f64()
+            );
+        }
+    })?;
+    let gen_seconds = t0.elapsed().as_secs_f64();
+    let truth = &humanoid.frames[1..=chunks * info.horizon];
+    let scores = vec![
+        score("humanoid actions (own)", &videos[0], truth, info.fps)?,
+        score(
+            "human actions via UniT (cross)",
+            &videos[1],
+            truth,
+            info.fps,
+        )?,
+    ];
+    let frames = videos[0].len() * 2;
+    print_table("scores against the humanoid's ground-truth video:", &scores);
+    write(
+        &common.out,
+        "demo",
+        side_by_side(&[truth, &videos[0], &videos[1]]),
+        info.fps,
+    )?;
+    std::fs::write(
+        common.out.join("metrics.json"),
+        serde_json::to_string_pretty(&scores)? + "\n",
+    )?;
+    println!(
+        "wrote {}/demo.mp4 and demo.gif (ground truth | own actions | human actions), metrics.json; \
+         {frames} frames generated in {gen_seconds:.1} s ({:.1} frames/s), {:.1} s in all",
+        common.out.display(),
+        frames as f64 / gen_seconds,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
+    let unit = load(common.checkpoint.as_deref(), "wm-unit-tabletop")?;
+    let raw = load(cross.raw_checkpoint.as_deref(), "wm-raw-tabletop")?;
+    if !unit.config.cond.uses_tokenizer() || raw.config.cond != CondMode::Raw {
+        bail!(
+            "--checkpoint must be a UniT-conditioned model and --raw-checkpoint a raw-action one; got `{}` and `{}`",
+            unit.config.cond,
+            raw.config.cond
+        );
+    }
+    let info = unit.info().clone();
+    if (raw.info().height, raw.info().width, raw.info().horizon)
+        != (info.height, info.width, info.horizon)
+    {
+        bail!("the UniT and raw checkpoints differ in frame size or chunk length");
+    }
+    let pair = episode_pair(common.episode, (info.height, info.width));
+    let directions: Vec<(usize, usize)> = match cross.from.as_deref() {
+        None => vec![(0, 1), (1, 0)],
+        Some("human") => vec![(0, 1)],
+        Some("humanoid") => vec![(1, 0)],
+        Some(other) => bail!("--from: expected human or humanoid, got `{other}`"),
+    };
+    let mut all = Vec::new();
+    for (src, dst) in directions {
+        let (source, target) = (&pair[src], &pair[dst]);
+        let obs = &target.frames[0];
+        let s = spec(&unit, obs, source, common.chunks, common)?;
+        let chunks = s.chunks;
+        let by_unit = unit.rollout(vec![s.clone()], |_, _, _| {})?.remove(0);
+        let by_raw = raw.rollout(vec![s], |_, _, _| {})?.remove(0);
+        let n = chunks * info.horizon;
+        let truth = &target.frames[1..=n];
+        let reference = &source.frames[1..=n];
+        let name = format!("{}_to_{}", source.kind.name(), target.kind.name());
+        let scores = vec![
+            score("UniT", &by_unit, truth, info.fps)?,
+            score("raw actions", &by_raw, truth, info.fps)?,
+        ];
+        print_table(
+            &format!(
+                "{} actions → {} video, scored against the ground-truth counterfactual:",
+                source.kind.name(),
+                target.kind.name()
+            ),
+            &scores,
+        );
+        write(
+            &common.out,
+            &name,
+            side_by_side(&[reference, &by_unit, &by_raw, truth]),
+            info.fps,
+        )?;
+        println!(
+            "wrote {}/{name}.mp4 (source reference | UniT | raw | ground-truth counterfactual)",
+            common.out.display()
+        );
+        all.push(serde_json::json!({ "direction": name, "scores": scores }));
+    }
+    std::fs::write(
+        common.out.join("cross_embodiment.json"),
+        serde_json::to_string_pretty(&all)? + "\n",
+    )?;
+    Ok(())
+}

@@ -1,0 +1,188 @@
+//! The world model through the real CLI on real files: `data gen` → `train autoencoder` →
+//! `train tokenizer` → `train wm` (unit and raw, evaluation rollouts, resume) → `demo` and
+//! `demo cross-embodiment` on the checkpoints just trained. A few steps each: this checks the
+//! pipeline and its files, not convergence.
+
+#![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
+
+use std::process::ExitCode;
+
+fn run(args: &[&str]) -> ExitCode {
+    wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
+}
+
+#[test]
+fn train_world_models_and_run_the_demos() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    for kind in ["human", "humanoid"] {
+        let generate = [
+            "data",
+            "gen",
+            "--out",
+            &p(kind),
+            "--embodiment",
+            kind,
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+        ];
+        assert_eq!(run(&generate), ExitCode::SUCCESS);
+    }
+    let (human, humanoid) = (p("human"), p("humanoid"));
+    let ae = [
+        "train",
+        "autoencoder",
+        "--data",
+        &human,
+        "--out",
+        &p("ae"),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+    ];
+    assert_eq!(run(&ae), ExitCode::SUCCESS);
+    let tok = [
+        "train",
+        "tokenizer",
+        "--data",
+        &human,
+        "--data",
+        &humanoid,
+        "--out",
+        &p("tok"),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+    ];
+    assert_eq!(run(&tok), ExitCode::SUCCESS);
+
+    let (ae_dir, tok_dir) = (p("ae"), p("tok"));
+    let train = |cond: &str, out: &str, steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "wm",
+            "--data",
+            &human,
+            "--data",
+            &humanoid,
+            "--autoencoder",
+            &ae_dir,
+            "--cond",
+            cond,
+            "--out",
+            out,
+            "--steps",
+            steps,
+            "--batch",
+            "2",
+            "--hidden",
+            "32",
+            "--depth",
+            "1",
+            "--heads",
+            "2",
+            "--sampler-steps",
+            "1",
+            "--save-every",
+            "2",
+            "--log-every",
+            "1",
+        ];
+        if cond != "raw" {
+            args.extend(["--tokenizer", &tok_dir]);
+        }
+        args.extend(extra);
+        run(&args)
+    };
+    let (unit, raw) = (p("wm_unit"), p("wm_raw"));
+    let eval = [
+        "--eval-data",
+        &humanoid,
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--eval-chunks",
+        "1",
+    ];
+    assert_eq!(train("unit", &unit, "2", &eval), ExitCode::SUCCESS);
+    let state = std::fs::read_to_string(dir.path().join("wm_unit/train_state.json")).unwrap();
+    assert!(state.contains("\"step\": 2"), "{state}");
+    let evals = std::fs::read_to_string(dir.path().join("wm_unit/eval.jsonl")).unwrap();
+    let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+    assert_eq!(row["step"], 2);
+    assert!(row["psnr_db"].as_f64().unwrap().is_finite() && row["frames"].as_u64().unwrap() == 4);
+    assert_eq!(train("unit", &unit, "3", &["--resume"]), ExitCode::SUCCESS);
+    let state = std::fs::read_to_string(dir.path().join("wm_unit/train_state.json")).unwrap();
+    assert!(state.contains("\"step\": 3"), "{state}");
+    assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
+    // A mode without its tokenizer, and a resume into another mode, are refused.
+    assert_eq!(
+        run(&[
+            "train",
+            "wm",
+            "--data",
+            &human,
+            "--autoencoder",
+            &ae_dir,
+            "--cond",
+            "unit",
+            "--out",
+            &p("x")
+        ]),
+        ExitCode::FAILURE
+    );
+    assert_eq!(train("raw", &unit, "4", &["--resume"]), ExitCode::FAILURE);
+
+    let demo = p("demo");
+    let common = [
+        "--checkpoint",
+        unit.as_str(),
+        "--out",
+        demo.as_str(),
+        "--chunks",
+        "1",
+        "--steps",
+        "1",
+    ];
+    assert_eq!(run(&[&["demo"][..], &common].concat()), ExitCode::SUCCESS);
+    for f in ["demo.mp4", "demo.gif", "metrics.json"] {
+        assert!(dir.path().join("demo").join(f).is_file(), "{f}");
+    }
+    let scores: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("demo/metrics.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(scores.as_array().unwrap().len(), 2);
+    let cross = [
+        &["demo", "cross-embodiment", "--raw-checkpoint", raw.as_str()][..],
+        &common,
+    ]
+    .concat();
+    assert_eq!(run(&cross), ExitCode::SUCCESS);
+    for f in [
+        "human_to_humanoid.mp4",
+        "humanoid_to_human.gif",
+        "cross_embodiment.json",
+    ] {
+        assert!(dir.path().join("demo").join(f).is_file(), "{f}");
+    }
+    // The raw checkpoint is refused where a UniT one is needed.
+    let swapped = [
+        "demo",
+        "cross-embodiment",
+        "--checkpoint",
+        raw.as_str(),
+        "--raw-checkpoint",
+        unit.as_str(),
+        "--out",
+        demo.as_str(),
+        "--chunks",
+        "1",
+    ];
+    assert_eq!(run(&swapped), ExitCode::FAILURE);
+}
