@@ -60,7 +60,7 @@ fn train_world_models_and_run_the_demos() {
     ];
     assert_eq!(run(&tok), ExitCode::SUCCESS);
 
-    let (ae_dir, tok_dir) = (p("ae"), p("tok"));
+    let (ae_dir, tok_dir, cache) = (p("ae"), p("tok"), p("cache"));
     let train = |cond: &str, out: &str, steps: &str, extra: &[&str]| {
         let mut args = vec![
             "train",
@@ -95,6 +95,7 @@ fn train_world_models_and_run_the_demos() {
         if cond != "raw" {
             args.extend(["--tokenizer", &tok_dir]);
         }
+        args.extend(["--latent-cache", &cache]);
         args.extend(extra);
         run(&args)
     };
@@ -116,6 +117,11 @@ fn train_world_models_and_run_the_demos() {
     let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
     assert_eq!(row["step"], 2);
     assert!(row["psnr_db"].as_f64().unwrap().is_finite() && row["frames"].as_u64().unwrap() == 4);
+    // One latent file per dataset (training and evaluation data), reused from here on.
+    assert_eq!(
+        std::fs::read_dir(dir.path().join("cache")).unwrap().count(),
+        2
+    );
     assert_eq!(train("unit", &unit, "3", &["--resume"]), ExitCode::SUCCESS);
     let state = std::fs::read_to_string(dir.path().join("wm_unit/train_state.json")).unwrap();
     assert!(state.contains("\"step\": 3"), "{state}");

@@ -64,6 +64,9 @@ struct CrossArgs {
     /// run when omitted.
     #[arg(long)]
     from: Option<String>,
+    /// Held-out episodes scored (from `--episode` on); the video shows the first.
+    #[arg(long, default_value_t = 1)]
+    episodes: usize,
 }
 
 #[derive(Debug, Serialize)]
@@ -264,48 +267,82 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
     {
         bail!("the UniT and raw checkpoints differ in frame size or chunk length");
     }
-    let pair = episode_pair(common.episode, (info.height, info.width));
     let directions: Vec<(usize, usize)> = match cross.from.as_deref() {
         None => vec![(0, 1), (1, 0)],
         Some("human") => vec![(0, 1)],
         Some("humanoid") => vec![(1, 0)],
         Some(other) => bail!("--from: expected human or humanoid, got `{other}`"),
     };
+    let pairs: Vec<_> = (common.episode..common.episode + cross.episodes.max(1))
+        .map(|i| episode_pair(i, (info.height, info.width)))
+        .filter(|p| p[0].frames.len() > info.horizon)
+        .collect();
+    if pairs.is_empty() {
+        bail!("no episode is long enough for one chunk");
+    }
     let mut all = Vec::new();
     for (src, dst) in directions {
-        let (source, target) = (&pair[src], &pair[dst]);
-        let obs = &target.frames[0];
-        let s = spec(&unit, obs, source, common.chunks, common)?;
-        let chunks = s.chunks;
-        let by_unit = unit.rollout(vec![s.clone()], |_, _, _| {})?.remove(0);
-        let by_raw = raw.rollout(vec![s], |_, _, _| {})?.remove(0);
-        let n = chunks * info.horizon;
-        let truth = &target.frames[1..=n];
-        let reference = &source.frames[1..=n];
-        let name = format!("{}_to_{}", source.kind.name(), target.kind.name());
-        let scores = vec![
-            score("UniT", &by_unit, truth, info.fps)?,
-            score("raw actions", &by_raw, truth, info.fps)?,
+        let mut cross_specs = Vec::new();
+        let mut own_specs = Vec::new();
+        for pair in &pairs {
+            let (source, target) = (&pair[src], &pair[dst]);
+            let s = spec(&unit, &target.frames[0], source, common.chunks, common)?;
+            own_specs.push(spec(&unit, &target.frames[0], target, s.chunks, common)?);
+            cross_specs.push(s);
+        }
+        let runs = [
+            ("UniT, source actions", &unit, &cross_specs),
+            ("raw, source actions", &raw, &cross_specs),
+            ("UniT, target's own actions", &unit, &own_specs),
+            ("raw, target's own actions", &raw, &own_specs),
         ];
+        let mut videos = Vec::new();
+        let mut scores = Vec::new();
+        for (panel, model, specs) in runs {
+            let out = model.rollout(specs.to_vec(), |_, _, _| {})?;
+            let mut per = Vec::new();
+            for (v, pair) in out.iter().zip(&pairs) {
+                per.push(score(panel, v, &pair[dst].frames[1..=v.len()], info.fps)?);
+            }
+            let mean = |f: fn(&Score) -> f64| per.iter().map(f).sum::<f64>() / per.len() as f64;
+            scores.push(Score {
+                panel: panel.into(),
+                psnr_db: mean(|s| s.psnr_db),
+                ssim: mean(|s| s.ssim),
+                flow_epe_px: mean(|s| s.flow_epe_px),
+            });
+            videos.push(out.into_iter().next().unwrap_or_default());
+        }
+        let (source, target) = (&pairs[0][src], &pairs[0][dst]);
+        let n = videos[0].len();
+        let name = format!("{}_to_{}", source.kind.name(), target.kind.name());
         print_table(
             &format!(
-                "{} actions → {} video, scored against the ground-truth counterfactual:",
+                "{} actions → {} video, {} held-out episodes, scored against the ground-truth counterfactual:",
                 source.kind.name(),
-                target.kind.name()
+                target.kind.name(),
+                pairs.len()
             ),
             &scores,
         );
         write(
             &common.out,
             &name,
-            side_by_side(&[reference, &by_unit, &by_raw, truth]),
+            side_by_side(&[
+                &source.frames[1..=n],
+                &videos[0],
+                &videos[1],
+                &target.frames[1..=n],
+            ]),
             info.fps,
         )?;
         println!(
             "wrote {}/{name}.mp4 (source reference | UniT | raw | ground-truth counterfactual)",
             common.out.display()
         );
-        all.push(serde_json::json!({ "direction": name, "scores": scores }));
+        all.push(
+            serde_json::json!({ "direction": name, "episodes": pairs.len(), "scores": scores }),
+        );
     }
     std::fs::write(
         common.out.join("cross_embodiment.json"),

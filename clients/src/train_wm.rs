@@ -85,6 +85,9 @@ pub struct WmArgs {
     eval_episodes: usize,
     #[arg(long, default_value_t = 3)]
     eval_chunks: usize,
+    /// Directory caching each dataset's latents (keyed by dataset path and autoencoder weights).
+    #[arg(long)]
+    latent_cache: Option<PathBuf>,
     /// Continue from `--out`'s last checkpoint (weights, EMA and step; Adam's moments restart).
     #[arg(long)]
     resume: bool,
@@ -132,11 +135,69 @@ fn normalizer_for(
     )?)
 }
 
+/// FNV-1a of a file: names latent caches after the autoencoder weights that made them.
+fn file_hash(path: &Path) -> anyhow::Result<u64> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    }))
+}
+
+/// Reads cached latents `[frames, C·h·w]` per episode, if the cache matches the episodes.
+fn read_cache(path: &Path, episodes: &[LoadedEpisode]) -> Option<Vec<Vec<Vec<f32>>>> {
+    let bytes = std::fs::read(path).ok()?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).ok()?;
+    let mut out = Vec::with_capacity(episodes.len());
+    for (i, ep) in episodes.iter().enumerate() {
+        let t = st.tensor(&format!("e{i}")).ok()?;
+        let shape = t.shape();
+        if shape.len() != 2 || shape[0] != ep.frames.len() {
+            return None;
+        }
+        let v: Vec<f32> = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        out.push(v.chunks_exact(shape[1]).map(<[f32]>::to_vec).collect());
+    }
+    Some(out)
+}
+
+fn write_cache(path: &Path, latents: &[Vec<Vec<f32>>]) -> anyhow::Result<()> {
+    let data: Vec<(String, Vec<u8>, Vec<usize>)> = latents
+        .iter()
+        .enumerate()
+        .map(|(i, frames)| {
+            let per = frames.first().map_or(0, Vec::len);
+            let bytes = frames
+                .iter()
+                .flatten()
+                .flat_map(|x| x.to_le_bytes())
+                .collect();
+            (format!("e{i}"), bytes, vec![frames.len(), per])
+        })
+        .collect();
+    let views = data
+        .iter()
+        .map(|(n, b, s)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (n.clone(), v))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let bytes = safetensors::serialize(views, None)?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    crate::write_atomic(path, &bytes)
+}
+
 fn load_sources(
     paths: &[PathBuf],
     autoencoder: &Autoencoder,
     tokenizer_norms: &[Normalizer],
     size: Option<(u32, u32)>,
+    cache: Option<(&Path, u64)>,
     device: &Device,
 ) -> anyhow::Result<Vec<Source>> {
     let registry = Registry::builtin();
@@ -146,6 +207,28 @@ fn load_sources(
         let norm = normalizer_for(path, &ds, &registry, tokenizer_norms)?;
         let episodes = LoadedEpisode::load_all(&ds)?;
         let started = Instant::now();
+        let cache_file = cache.map(|(dir, ae)| {
+            let name = std::fs::canonicalize(path).unwrap_or_else(|_| path.clone());
+            let tag = name
+                .display()
+                .to_string()
+                .bytes()
+                .fold(ae, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            dir.join(format!("latents-{tag:016x}.safetensors"))
+        });
+        if let Some(latents) = cache_file.as_deref().and_then(|f| read_cache(f, &episodes)) {
+            eprintln!(
+                "{}: {} episodes, latents from the cache",
+                path.display(),
+                episodes.len()
+            );
+            out.push(Source {
+                norm,
+                episodes,
+                latents,
+            });
+            continue;
+        }
         let mut latents = Vec::with_capacity(episodes.len());
         for ep in &episodes {
             if let (Some(want), Some(f)) = (size, ep.frames.first())
@@ -169,6 +252,9 @@ fn load_sources(
                 per_frame.extend(v.chunks_exact(per).map(<[f32]>::to_vec));
             }
             latents.push(per_frame);
+        }
+        if let Some(f) = &cache_file {
+            write_cache(f, &latents)?;
         }
         eprintln!(
             "{}: {} ({}), {} episodes encoded in {:.0} s",
@@ -222,7 +308,17 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         _ => Vec::new(),
     };
 
-    let sources = load_sources(&args.data, &autoencoder, &tokenizer_norms, None, &plain)?;
+    let ae_hash = file_hash(&args.autoencoder.join("model.safetensors"))?
+        ^ file_hash(&args.autoencoder.join("config.json"))?.rotate_left(1);
+    let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
+    let sources = load_sources(
+        &args.data,
+        &autoencoder,
+        &tokenizer_norms,
+        None,
+        cache,
+        &plain,
+    )?;
     let first = sources
         .first()
         .and_then(|s| s.episodes.first())
@@ -341,6 +437,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         &autoencoder,
         &tokenizer_norms,
         Some((w, h)),
+        cache,
         &plain,
     )?;
     let mut optim = AdamWConfig::new()
