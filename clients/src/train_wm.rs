@@ -503,7 +503,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             args.ema.min(1.0 - 1.0 / (step + 2) as f64),
         );
         step += 1;
-        if step % args.log_every == 0 || step == args.steps {
+        if step.is_multiple_of(args.log_every) || step == args.steps {
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
                 "step {step}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s ({:.1} samples/s)",
@@ -516,10 +516,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             loss_sum = 0.0;
             loss_n = 0;
         }
-        if step % args.save_every == 0 || step == args.steps {
+        if step.is_multiple_of(args.save_every) || step == args.steps {
             save(&args, &assemble(ema.clone())?, &model, step, cond)?;
         }
-        if !eval_sources.is_empty() && (step % args.eval_every == 0 || step == args.steps) {
+        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == args.steps) {
             let wm = assemble(ema.clone())?;
             let report = evaluate(
                 &wm,

@@ -158,8 +158,8 @@ impl WorldModel {
         let f = autoencoder.config.spatial_factor() * config.dit.patch;
         if config.height == 0
             || config.width == 0
-            || config.height % f != 0
-            || config.width % f != 0
+            || !config.height.is_multiple_of(f)
+            || !config.width.is_multiple_of(f)
         {
             return bad(format!(
                 "frame size {}x{} must be a positive multiple of {f} (autoencoder factor × patch)",
