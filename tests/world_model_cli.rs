@@ -126,6 +126,58 @@ fn train_world_models_and_run_the_demos() {
     let state = std::fs::read_to_string(dir.path().join("wm_unit/train_state.json")).unwrap();
     assert!(state.contains("\"step\": 3"), "{state}");
     assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
+    // WM-Action: an action-only tokenizer (no visual anchoring) conditions the third mode.
+    let tok_a = p("tok_action");
+    let action_only = [
+        "train",
+        "tokenizer",
+        "--data",
+        &human,
+        "--data",
+        &humanoid,
+        "--out",
+        &tok_a,
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+        "--action-only",
+    ];
+    assert_eq!(run(&action_only), ExitCode::SUCCESS);
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("tok_action/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["reconstruction_loss_weights"]["vision"], 0.0);
+    let wm_action = [
+        "train",
+        "wm",
+        "--data",
+        &human,
+        "--autoencoder",
+        &ae_dir,
+        "--tokenizer",
+        &tok_a,
+        "--cond",
+        "action-tokenizer",
+        "--out",
+        &p("wm_action"),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+        "--hidden",
+        "32",
+        "--depth",
+        "1",
+        "--heads",
+        "2",
+        "--latent-cache",
+        &cache,
+    ];
+    assert_eq!(run(&wm_action), ExitCode::SUCCESS);
+    let cfg = std::fs::read_to_string(dir.path().join("wm_action/config.json")).unwrap();
+    assert!(cfg.contains("\"action-tokenizer\""), "{cfg}");
     // A mode without its tokenizer, and a resume into another mode, are refused.
     assert_eq!(
         run(&[

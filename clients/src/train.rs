@@ -16,7 +16,7 @@ use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, WindowConfig};
 use wmunit_model::unit::alexnet::AlexNet;
 use wmunit_model::unit::backbone::VisualBackbone;
-use wmunit_model::unit::train::multi_scenario_losses;
+use wmunit_model::unit::train::{ScenarioLosses, multi_scenario_losses};
 use wmunit_model::unit::{Presence, TokenizerInput, UnitConfig, UnitTokenizer};
 use wmunit_video::Frame;
 
@@ -56,6 +56,10 @@ pub struct TokenizerArgs {
     /// Continue from the checkpoint in --out (weights and step; the optimizer state restarts).
     #[arg(long)]
     resume: bool,
+    /// Train an action-only tokenizer (the paper's WM-Action baseline): only the action-only
+    /// route, vision reconstruction weight 0, so nothing anchors its codes to vision.
+    #[arg(long)]
+    action_only: bool,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -170,6 +174,10 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: not a UniT config", p.display()))?,
         None => UnitConfig::tabletop(),
     };
+    let mut config = config;
+    if args.action_only {
+        config.reconstruction_loss_weights.vision = 0.0;
+    }
     let image_size = config.backbone_cfg.image_size.unwrap_or(128) as u32;
     let registry = Registry::builtin();
     let sources = load_sources(&args.data, &registry)?;
@@ -266,7 +274,22 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             ),
             &device,
         );
-        let losses = multi_scenario_losses(&model, &input, mask)?;
+        let losses = if args.action_only {
+            // WM-Action's tokenizer: the action-only route alone, no visual anchoring.
+            let l = model.losses(&input, mask)?;
+            let pair = (
+                l.vision.clone().into_scalar::<f32>(),
+                l.action.clone().into_scalar::<f32>(),
+            );
+            ScenarioLosses {
+                all: l,
+                both: pair,
+                vision_only: pair,
+                action_only: pair,
+            }
+        } else {
+            multi_scenario_losses(&model, &input, mask)?
+        };
         let total = losses.all.total.clone();
         let grads = GradientsParams::from_grads(total.backward(), &model);
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
