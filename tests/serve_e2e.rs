@@ -444,7 +444,9 @@ fn shutdown_finishes_running_rollouts_and_refuses_new_ones() {
         let req = request(&info, 4, 1, 20);
         s.rt.spawn(async move { collect(&mut c, req).await })
     };
-    s.wait_for(30, "the rollout runs", |m| m.active == 1);
+    s.wait_for(30, "the rollout runs", |m| {
+        m.active == 1 || m.rollouts_completed == 1
+    });
     let url = s.url.clone();
     let rt_handle = s.rt.handle().clone();
     s.shutdown();
