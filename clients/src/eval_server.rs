@@ -2,8 +2,8 @@
 //! server and scores the generated videos against the recorded ones with the batch evaluation
 //! job.
 //!
-//! For each episode: the first frame is the observation, the recorded state at row 0 and the
-//! actions of rows `0..chunks*horizon` condition the rollout, and the reference is the recorded
+//! For each episode: the first frame is the observation, the recorded states at each chunk's
+//! first row and the actions of rows `0..chunks*horizon` condition the rollout, and the reference is the recorded
 //! frames `0..=chunks*horizon` (the action at row t leads to frame t+1). Both videos start with
 //! the observation frame; `--skip-first 1` leaves it out of the scores.
 
@@ -131,7 +131,10 @@ pub fn run(args: &ServerEvalArgs, config: &EvalConfig) -> anyhow::Result<EvalRep
             let input = RolloutInput {
                 observation: Observation::Frame(frames[0].clone()),
                 embodiment: e.name.clone(),
-                state: episode.state_at(0).to_vec(),
+                // The recorded state at each chunk's first row, as the data knows it.
+                state: (0..chunks)
+                    .flat_map(|c| episode.state_at(c * horizon).to_vec())
+                    .collect(),
                 actions: episode.action[..rows * episode.action_dim].to_vec(),
                 chunks,
                 steps: args.steps,

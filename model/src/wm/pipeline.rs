@@ -231,7 +231,7 @@ impl WorldModel {
             code_levels: tokenizer
                 .as_ref()
                 .map_or(0, |t| t.config.vq_cfg.stages.len().max(1)),
-            backend: "burn-flex (CPU)".into(),
+            backend: backend_name(device).into(),
             device: format!("{device:?}"),
         };
         Ok(WorldModel {
@@ -428,6 +428,18 @@ impl WorldModel {
             indices,
             levels,
         })
+    }
+}
+
+/// The burn backend behind a device, from its debug name (burn's `Device` names its backend).
+fn backend_name(device: &Device) -> &'static str {
+    let name = format!("{device:?}").to_lowercase();
+    if name.contains("wgpu") {
+        "burn-wgpu (GPU)"
+    } else if name.contains("cuda") {
+        "burn-cuda (GPU)"
+    } else {
+        "burn-flex (CPU)"
     }
 }
 
