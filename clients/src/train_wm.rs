@@ -519,7 +519,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         if step.is_multiple_of(args.save_every) || step == args.steps {
             save(&args, &assemble(ema.clone())?, &model, step, cond)?;
         }
-        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == args.steps) {
+        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == args.steps)
+        {
             let wm = assemble(ema.clone())?;
             let report = evaluate(
                 &wm,
