@@ -8,7 +8,9 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
 
+use super::dropout::dropout;
 use super::rope::Rope;
+use burn::tensor::activation::softmax;
 
 /// `softmax(q·kᵀ/√d_h)·v` per head. `q [B, Sq, D]`, `k`, `v [B, Sk, D]` → `[B, Sq, D]`.
 pub fn multi_head(
@@ -17,6 +19,19 @@ pub fn multi_head(
     v: Tensor<3>,
     heads: usize,
     rope: Option<&Rope>,
+) -> Tensor<3> {
+    multi_head_with_dropout(q, k, v, heads, rope, 0.0)
+}
+
+/// [`multi_head`] with dropout on the attention probabilities while training (HF's
+/// `attention_probs_dropout_prob`); the fused kernel takes no dropout, so that case is explicit.
+pub fn multi_head_with_dropout(
+    q: Tensor<3>,
+    k: Tensor<3>,
+    v: Tensor<3>,
+    heads: usize,
+    rope: Option<&Rope>,
+    attention_dropout: f64,
 ) -> Tensor<3> {
     let [b, sq, d] = q.dims();
     let hd = d / heads;
@@ -29,14 +44,18 @@ pub fn multi_head(
         q = rope.apply(q);
         k = rope.apply(k);
     }
-    let options = AttentionModuleOptions {
-        scale: None,
-        softcap: None,
-        is_causal: false,
+    let out = if attention_dropout > 0.0 && q.device().is_autodiff() {
+        let scores = q.matmul(k.swap_dims(2, 3)) / (hd as f64).sqrt();
+        dropout(softmax(scores, 3), attention_dropout).matmul(v)
+    } else {
+        let options = AttentionModuleOptions {
+            scale: None,
+            softcap: None,
+            is_causal: false,
+        };
+        attention(q, k, v, None, None, options)
     };
-    attention(q, k, v, None, None, options)
-        .swap_dims(1, 2)
-        .reshape([b, sq, d])
+    out.swap_dims(1, 2).reshape([b, sq, d])
 }
 
 /// Attention with its four projections: self-attention when `context` is `None`, otherwise

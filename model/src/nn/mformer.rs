@@ -113,7 +113,45 @@ impl MFormer {
             .val()
             .select(0, types)
             .unsqueeze_dim(0);
+        // HF's embedding dropout (hidden_dropout_prob), as the official M-Former applies it.
+        let p = self.encoder.layer.first().map_or(0.0, |l| l.hidden_dropout);
+        let x = super::dropout::dropout(x, p);
         let x = self.layernorm.forward(self.encoder.forward(x));
         x.narrow(1, 0, q)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn config(p: f64) -> MFormerConfig {
+        serde_json::from_value(serde_json::json!({
+            "hidden_size": 16, "num_hidden_layers": 1, "num_attention_heads": 2,
+            "intermediate_size": 32, "hidden_dropout_prob": p, "attention_probs_dropout_prob": p,
+            "query_num": 2, "input_hidden_size": 8
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn dropout_acts_only_while_training() {
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let m = config(0.1).init(16, &device);
+            let c = Tensor::<3>::random([2, 3, 8], Distribution::Normal(0.0, 1.0), &device);
+            let t = Tensor::<3>::random([2, 3, 8], Distribution::Normal(0.0, 1.0), &device);
+            let a = m.forward(c.clone(), t.clone());
+            let b = m.forward(c, t);
+            let diff = (a - b).abs().max().into_scalar::<f32>();
+            if device.is_autodiff() {
+                assert!(
+                    diff > 1e-4,
+                    "dropout 0.1 in training changes the output: {diff}"
+                );
+            } else {
+                assert_eq!(diff, 0.0, "inference is deterministic");
+            }
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! Blocks shared by the tokenizer and the world model, written once.
 
 pub mod attention;
+pub mod dropout;
 pub mod mformer;
 pub mod rope;
 pub mod vit;

@@ -4,6 +4,8 @@
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::gelu;
+
+use super::dropout::dropout;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -44,6 +46,8 @@ pub struct SelfAttention {
     pub key: Linear,
     pub value: Linear,
     pub heads: usize,
+    #[module(skip)]
+    pub attention_dropout: f64,
 }
 
 #[derive(Module, Debug)]
@@ -64,6 +68,8 @@ pub struct VitLayer {
     pub layernorm_after: LayerNorm,
     pub intermediate: Dense,
     pub output: Dense,
+    #[module(skip)]
+    pub hidden_dropout: f64,
 }
 
 /// `encoder.layer.{i}` of an HF ViT.
@@ -92,6 +98,7 @@ impl VitConfig {
                     key: linear(h, h, device),
                     value: linear(h, h, device),
                     heads: self.num_attention_heads,
+                    attention_dropout: self.attention_probs_dropout_prob,
                 },
                 output: Dense {
                     dense: linear(h, h, device),
@@ -104,6 +111,7 @@ impl VitConfig {
             output: Dense {
                 dense: linear(i, h, device),
             },
+            hidden_dropout: self.hidden_dropout_prob,
         }
     }
 
@@ -121,7 +129,8 @@ impl SelfAttention {
     /// order before the output projection.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let (q, k) = (self.query.forward(x.clone()), self.key.forward(x.clone()));
-        super::attention::multi_head(q, k, self.value.forward(x), self.heads, None)
+        let v = self.value.forward(x);
+        super::attention::multi_head_with_dropout(q, k, v, self.heads, None, self.attention_dropout)
     }
 }
 
@@ -131,13 +140,14 @@ impl VitLayer {
             .attention
             .attention
             .forward(self.layernorm_before.forward(x.clone()));
-        let h = x + self.attention.output.dense.forward(a);
+        let p = self.hidden_dropout;
+        let h = x + dropout(self.attention.output.dense.forward(a), p);
         let m = gelu(
             self.intermediate
                 .dense
                 .forward(self.layernorm_after.forward(h.clone())),
         );
-        h + self.output.dense.forward(m)
+        h + dropout(self.output.dense.forward(m), p)
     }
 }
 

@@ -135,6 +135,8 @@ impl Dinov2Config {
                                 key: lin(h, h),
                                 value: lin(h, h),
                                 heads: self.num_attention_heads,
+                                // A frozen backbone: never trained here.
+                                attention_dropout: 0.0,
                             },
                             output: Dense { dense: lin(h, h) },
                         },
