@@ -5,7 +5,27 @@
 
 #![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
 
+use std::path::Path;
 use std::process::ExitCode;
+
+use burn::tensor::Device;
+use wmunit_model::wm::WorldModel;
+use wmunit_server::{RunningServer, ServerConfig};
+
+/// `(panel, [PSNR, SSIM, EPE])` of every direction in a `cross_embodiment.json`.
+fn scores_of(path: &Path) -> Vec<(String, [f64; 3])> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let mut out = Vec::new();
+    for direction in json.as_array().unwrap() {
+        for s in direction["scores"].as_array().unwrap() {
+            let panel = format!("{}: {}", direction["direction"], s["panel"]);
+            let v = |k: &str| s[k].as_f64().unwrap();
+            out.push((panel, [v("psnr_db"), v("ssim"), v("flow_epe_px")]));
+        }
+    }
+    out
+}
 
 fn run(args: &[&str]) -> ExitCode {
     wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
@@ -229,6 +249,78 @@ fn train_world_models_and_run_the_demos() {
     ] {
         assert!(dir.path().join("demo").join(f).is_file(), "{f}");
     }
+    // The same demo against two running servers gives the same scores (the server's batching
+    // may move a pixel by at most 1/255, hence the tolerance) and the same files.
+    let local_scores = scores_of(&dir.path().join("demo/cross_embodiment.json"));
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let start = |ckpt: &str| {
+        let model = WorldModel::load(Path::new(ckpt), &Device::flex()).unwrap();
+        rt.block_on(RunningServer::start(
+            model,
+            ServerConfig::default(),
+            "127.0.0.1:0".parse().unwrap(),
+        ))
+        .unwrap()
+    };
+    let (unit_server, raw_server) = (start(&unit), start(&raw));
+    let remote_out = p("demo_remote");
+    let remote = [
+        "demo",
+        "cross-embodiment",
+        "--server",
+        &unit_server.url(),
+        "--raw-server",
+        &raw_server.url(),
+        "--out",
+        &remote_out,
+        "--chunks",
+        "1",
+        "--steps",
+        "1",
+    ];
+    assert_eq!(run(&remote), ExitCode::SUCCESS);
+    let remote_scores = scores_of(&dir.path().join("demo_remote/cross_embodiment.json"));
+    assert_eq!(local_scores.len(), remote_scores.len());
+    for ((panel, l), (panel_r, r)) in local_scores.iter().zip(&remote_scores) {
+        assert_eq!(panel, panel_r);
+        assert!((l[0] - r[0]).abs() < 0.5, "{panel}: PSNR {l:?} vs {r:?}");
+        assert!((l[1] - r[1]).abs() < 0.02, "{panel}: SSIM {l:?} vs {r:?}");
+    }
+    assert!(
+        dir.path()
+            .join("demo_remote/human_to_humanoid.mp4")
+            .is_file()
+    );
+    // A server given where the raw model belongs is refused, as is `--local` with a server.
+    let swapped_servers = [
+        "demo",
+        "cross-embodiment",
+        "--server",
+        &raw_server.url(),
+        "--raw-server",
+        &unit_server.url(),
+        "--out",
+        &remote_out,
+        "--chunks",
+        "1",
+    ];
+    assert_eq!(run(&swapped_servers), ExitCode::FAILURE);
+    let both = [
+        "demo",
+        "cross-embodiment",
+        "--local",
+        "--server",
+        &unit_server.url(),
+    ];
+    assert_ne!(run(&both), ExitCode::SUCCESS);
+    for s in [unit_server, raw_server] {
+        rt.block_on(s.shutdown()).unwrap();
+    }
+
     // The raw checkpoint is refused where a UniT one is needed.
     let swapped = [
         "demo",

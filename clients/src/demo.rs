@@ -3,7 +3,8 @@
 //! first frame with its own actions and, next to it, with the *human* performing the same motion
 //! (conditioning through UniT); both are scored against the humanoid's ground-truth video, which is
 //! the exact counterfactual of the human episode. `demo cross-embodiment` compares UniT with raw
-//! actions in both directions.
+//! actions in both directions, in-process or against running servers (`--server`,
+//! `--raw-server`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -17,8 +18,10 @@ use wmunit_metrics::epe::epe_video;
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
 use wmunit_model::unit::alexnet::weights_dir;
-use wmunit_model::wm::{CondMode, RolloutSpec, WorldModel};
+use wmunit_model::wm::{RolloutSpec, WorldModel};
 use wmunit_video::{Frame, Video, write_video};
+
+use crate::generator::Generator;
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -67,6 +70,16 @@ struct CrossArgs {
     /// Held-out episodes scored (from `--episode` on); the video shows the first.
     #[arg(long, default_value_t = 1)]
     episodes: usize,
+    /// Roll the UniT-conditioned model out on this server (`http://host:port`, as `wmunit
+    /// serve` prints) instead of loading `--checkpoint`.
+    #[arg(long, conflicts_with = "checkpoint")]
+    server: Option<String>,
+    /// Roll the raw-action model out on this server instead of loading `--raw-checkpoint`.
+    #[arg(long, conflicts_with = "raw_checkpoint")]
+    raw_server: Option<String>,
+    /// Both models in-process (the default without `--server`/`--raw-server`).
+    #[arg(long, conflicts_with_all = ["server", "raw_server"])]
+    local: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -93,15 +106,15 @@ fn episode_pair(index: usize, size: (usize, usize)) -> [wmunit_data::tabletop::E
     [Kind::Human, Kind::Humanoid].map(|k| generate(0, Split::Test, index, k, &config))
 }
 
-/// A rollout of `model` from `observation` driven by `actor`'s states and actions.
+/// A rollout with chunks of `hz` frames from `observation`, driven by `actor`'s states and
+/// actions.
 fn spec(
-    wm: &WorldModel,
+    hz: usize,
     observation: &Frame,
     actor: &wmunit_data::tabletop::Episode,
     chunks: usize,
     common: &Common,
 ) -> anyhow::Result<RolloutSpec> {
-    let hz = wm.info().horizon;
     let dim = actor.kind.dim();
     let frames = actor.states.len() / dim;
     let chunks = chunks.min((frames - 1) / hz);
@@ -195,8 +208,8 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
     let info = wm.info().clone();
     let [human, humanoid] = episode_pair(common.episode, (info.height, info.width));
     let obs = &humanoid.frames[0];
-    let own = spec(&wm, obs, &humanoid, common.chunks, common)?;
-    let cross = spec(&wm, obs, &human, own.chunks, common)?;
+    let own = spec(info.horizon, obs, &humanoid, common.chunks, common)?;
+    let cross = spec(info.horizon, obs, &human, own.chunks, common)?;
     let chunks = own.chunks;
     println!(
         "WM-UniT ({} conditioning, {}x{}, {} chunks of {} frames, {} sampler steps): held-out episode {}",
@@ -251,21 +264,42 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A model given by URL (`server`) or checkpoint directory (default: the shipped `default`).
+fn generator(server: Option<&str>, dir: Option<&Path>, default: &str) -> anyhow::Result<Generator> {
+    match server {
+        Some(url) => Generator::remote(url),
+        None => {
+            Generator::local(&dir.map_or_else(|| weights_dir().join(default), Path::to_path_buf))
+        }
+    }
+}
+
 fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
-    let unit = load(common.checkpoint.as_deref(), "wm-unit-tabletop")?;
-    let raw = load(cross.raw_checkpoint.as_deref(), "wm-raw-tabletop")?;
-    if !unit.config.cond.uses_tokenizer() || raw.config.cond != CondMode::Raw {
+    // `--local` only spells out the default; clap keeps it apart from the server flags.
+    let (server, raw_server) = if cross.local {
+        (None, None)
+    } else {
+        (cross.server.as_deref(), cross.raw_server.as_deref())
+    };
+    let mut unit = generator(server, common.checkpoint.as_deref(), "wm-unit-tabletop")?;
+    let mut raw = generator(
+        raw_server,
+        cross.raw_checkpoint.as_deref(),
+        "wm-raw-tabletop",
+    )?;
+    let (info, raw_info) = (unit.info()?, raw.info()?);
+    if info.cond_mode == "raw" || raw_info.cond_mode != "raw" {
         bail!(
-            "--checkpoint must be a UniT-conditioned model and --raw-checkpoint a raw-action one; got `{}` and `{}`",
-            unit.config.cond,
-            raw.config.cond
+            "the first model (--checkpoint/--server) must be UniT-conditioned and the second \
+             (--raw-checkpoint/--raw-server) a raw-action one; got `{}` and `{}`",
+            info.cond_mode,
+            raw_info.cond_mode
         );
     }
-    let info = unit.info().clone();
-    if (raw.info().height, raw.info().width, raw.info().horizon)
+    if (raw_info.height, raw_info.width, raw_info.horizon)
         != (info.height, info.width, info.horizon)
     {
-        bail!("the UniT and raw checkpoints differ in frame size or chunk length");
+        bail!("the UniT and raw models differ in frame size or chunk length");
     }
     let directions: Vec<(usize, usize)> = match cross.from.as_deref() {
         None => vec![(0, 1), (1, 0)],
@@ -286,20 +320,33 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
         let mut own_specs = Vec::new();
         for pair in &pairs {
             let (source, target) = (&pair[src], &pair[dst]);
-            let s = spec(&unit, &target.frames[0], source, common.chunks, common)?;
-            own_specs.push(spec(&unit, &target.frames[0], target, s.chunks, common)?);
+            let s = spec(
+                info.horizon,
+                &target.frames[0],
+                source,
+                common.chunks,
+                common,
+            )?;
+            own_specs.push(spec(
+                info.horizon,
+                &target.frames[0],
+                target,
+                s.chunks,
+                common,
+            )?);
             cross_specs.push(s);
         }
         let runs = [
-            ("UniT, source actions", &unit, &cross_specs),
-            ("raw, source actions", &raw, &cross_specs),
-            ("UniT, target's own actions", &unit, &own_specs),
-            ("raw, target's own actions", &raw, &own_specs),
+            ("UniT, source actions", false, &cross_specs),
+            ("raw, source actions", true, &cross_specs),
+            ("UniT, target's own actions", false, &own_specs),
+            ("raw, target's own actions", true, &own_specs),
         ];
         let mut videos = Vec::new();
         let mut scores = Vec::new();
-        for (panel, model, specs) in runs {
-            let out = model.rollout(specs.to_vec(), |_, _, _| {})?;
+        for (panel, is_raw, specs) in runs {
+            let model = if is_raw { &mut raw } else { &mut unit };
+            let out = model.rollout(specs.to_vec())?;
             let mut per = Vec::new();
             for (v, pair) in out.iter().zip(&pairs) {
                 per.push(score(panel, v, &pair[dst].frames[1..=v.len()], info.fps)?);

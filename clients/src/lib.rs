@@ -9,6 +9,7 @@ mod data;
 mod demo;
 mod eval;
 mod eval_server;
+mod generator;
 mod remote;
 mod rollout;
 mod serve;
