@@ -16,6 +16,7 @@ use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, WindowConfig};
 use wmunit_model::unit::alexnet::AlexNet;
 use wmunit_model::unit::backbone::VisualBackbone;
+use wmunit_model::unit::codebook_usage::CodebookUsage;
 use wmunit_model::unit::train::{ScenarioLosses, multi_scenario_losses};
 use wmunit_model::unit::{Presence, TokenizerInput, UnitConfig, UnitTokenizer};
 use wmunit_video::Frame;
@@ -223,6 +224,8 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
     let window = WindowConfig::default();
     let started = Instant::now();
     let first = step;
+    // Codes chosen since the last progress line, per residual-VQ stage.
+    let mut usage = CodebookUsage::new(&model.vq.codebook_sizes());
     while step < args.steps {
         let mut rng = Rng::derive(args.seed, "tokenizer-batch", step as u64);
         let mut windows = Vec::with_capacity(args.batch);
@@ -290,6 +293,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         } else {
             multi_scenario_losses(&model, &input, mask)?
         };
+        usage.add(losses.all.indices.clone())?;
         let total = losses.all.total.clone();
         let grads = GradientsParams::from_grads(total.backward(), &model);
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
@@ -298,7 +302,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
             let rate = (step - first) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
-                "step {step}/{}  loss {:.4}  vision {:.4}  action {:.4}  vq {:.4}  action-only rows: vision {:.4} action {:.4}  {:.2} steps/s",
+                "step {step}/{}  loss {:.4}  vision {:.4}  action {:.4}  vq {:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s",
                 args.steps,
                 scalar(&losses.all.total),
                 scalar(&losses.all.vision),
@@ -306,8 +310,10 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
                 scalar(&losses.all.vq),
                 losses.action_only.0,
                 losses.action_only.1,
+                usage.summary(),
                 rate
             );
+            usage.reset();
         }
         if step % args.save_every == 0 || step == args.steps {
             save(

@@ -66,6 +66,8 @@ pub struct TokenizerLosses {
     /// `[B, N, C]` and `[B, T, A]` predictions.
     pub vision_pred: Tensor<3>,
     pub action_pred: Tensor<3>,
+    /// `[B, Q, stages]` codes the rows chose (for codebook-usage reports).
+    pub indices: Tensor<3, Int>,
 }
 
 impl UnitTokenizer {
@@ -318,6 +320,7 @@ impl UnitTokenizer {
             masked_smooth_l1(action_pred.clone(), input.actions.clone(), action_mask).mean();
         let w = &self.config.reconstruction_loss_weights;
         let vq = out.quantized.loss;
+        let indices = out.quantized.indices;
         let total =
             vision.clone() * w.vision + action.clone() * w.action + vq.clone() * w.vq_commitment;
         Ok(TokenizerLosses {
@@ -327,6 +330,7 @@ impl UnitTokenizer {
             total,
             vision_pred,
             action_pred,
+            indices,
         })
     }
 }

@@ -98,6 +98,7 @@ pub fn multi_scenario_losses(
             total,
             vision_pred,
             action_pred,
+            indices: quantized.indices,
         },
     })
 }
