@@ -74,6 +74,63 @@ fn train_and_resume() {
     )
     .unwrap();
     assert_eq!(state["step"], 3, "resumed from step 2");
+
+    // The report on the paired episodes: without noise the noisy route is the clean one
+    // (ratio 1, no drift); with noise it differs. The baseline slot takes any tokenizer.
+    let report = |noise: &str, name: &str| {
+        let code = run(&[
+            "tokenizer",
+            "report",
+            "--checkpoint",
+            &out,
+            "--baseline",
+            &out,
+            "--data",
+            &human,
+            "--data",
+            &humanoid,
+            "--noise",
+            noise,
+            "--out",
+            &p(name),
+        ]);
+        assert_eq!(code, ExitCode::SUCCESS);
+        assert!(dir.path().join(name).join("alignment_pca.png").is_file());
+        let json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join(name).join("report.json")).unwrap(),
+        )
+        .unwrap();
+        json
+    };
+    let clean = report("0", "report0");
+    assert!(clean["paired_windows"].as_u64().unwrap() >= 3);
+    let tokenizers = clean["tokenizers"].as_array().unwrap();
+    assert_eq!(tokenizers.len(), 2);
+    assert_eq!(tokenizers[0]["alignment"], tokenizers[1]["alignment"]);
+    for r in tokenizers[0]["reconstruction"].as_array().unwrap() {
+        assert!(r["action_mse"].as_f64().unwrap() > 0.0, "{r}");
+        assert_eq!(r["noise_ratio"].as_f64().unwrap(), 1.0, "{r}");
+        assert_eq!(r["feature_drift"].as_f64().unwrap(), 0.0, "{r}");
+    }
+    let noisy = report("0.5", "report1");
+    for r in noisy["tokenizers"][0]["reconstruction"].as_array().unwrap() {
+        assert!(r["feature_drift"].as_f64().unwrap() > 0.0, "{r}");
+        assert_ne!(r["noise_ratio"].as_f64().unwrap(), 1.0, "{r}");
+    }
+    // One dataset is not a pair.
+    assert_ne!(
+        run(&[
+            "tokenizer",
+            "report",
+            "--checkpoint",
+            &out,
+            "--data",
+            &human,
+            "--out",
+            &p("report2")
+        ]),
+        ExitCode::SUCCESS
+    );
     // Missing dataset: a clear failure, nothing written.
     assert_ne!(
         run(&[

@@ -1,6 +1,7 @@
 //! The `wmunit` command-line client. Each subcommand lives in its own module; `main_with_args`
 //! parses and dispatches, so tests can run the real commands in-process.
 
+mod alignment;
 mod bench;
 mod bench_rollout;
 mod bench_serve;
@@ -14,6 +15,7 @@ mod remote;
 mod rollout;
 mod serve;
 mod tokenizer;
+mod tokenizer_report;
 mod train;
 mod train_autoencoder;
 mod train_wm;

@@ -1,4 +1,5 @@
-//! `wmunit tokenizer encode`: UniT tokens and features for batches stored in safetensors files.
+//! `wmunit tokenizer encode`: UniT tokens and features for batches stored in safetensors files
+//! (`tokenizer report` lives in its own file).
 
 use std::path::PathBuf;
 
@@ -13,6 +14,9 @@ use wmunit_model::unit::{Presence, TokenizerInput, UnitTokenizer};
 pub enum TokenizerCommand {
     /// Encode actions (and optionally observation pairs) into UniT features and codes.
     Encode(EncodeArgs),
+    /// Reconstruction, noise robustness and cross-embodiment alignment of a trained tokenizer
+    /// on paired held-out episodes.
+    Report(crate::tokenizer_report::ReportArgs),
 }
 
 #[derive(Args)]
@@ -31,8 +35,10 @@ pub struct EncodeArgs {
 }
 
 pub fn run(cmd: TokenizerCommand) -> anyhow::Result<()> {
-    let TokenizerCommand::Encode(args) = cmd;
-    encode(&args)
+    match cmd {
+        TokenizerCommand::Encode(args) => encode(&args),
+        TokenizerCommand::Report(args) => crate::tokenizer_report::run(&args),
+    }
 }
 
 /// One input tensor as f32 or i64 values, whatever its stored dtype.
