@@ -23,12 +23,16 @@ pub struct GeneratorInfo {
     pub fps: f64,
 }
 
+// A demo makes two generators, so boxing both variants costs nothing and keeps the enum small.
 pub enum Generator {
     Local(Box<WorldModel>),
-    Remote {
-        remote: Remote,
-        rt: tokio::runtime::Runtime,
-    },
+    Remote(Box<Connection>),
+}
+
+/// A server connection and the runtime that drives it from synchronous code.
+pub struct Connection {
+    remote: Remote,
+    rt: tokio::runtime::Runtime,
 }
 
 impl Generator {
@@ -45,7 +49,7 @@ impl Generator {
             .enable_all()
             .build()?;
         let remote = rt.block_on(Remote::connect(url))?;
-        Ok(Generator::Remote { remote, rt })
+        Ok(Generator::Remote(Box::new(Connection { remote, rt })))
     }
 
     pub fn info(&self) -> anyhow::Result<GeneratorInfo> {
@@ -60,8 +64,8 @@ impl Generator {
                     fps: i.fps,
                 }
             }
-            Generator::Remote { remote, .. } => {
-                let i = &remote.info;
+            Generator::Remote(c) => {
+                let i = &c.remote.info;
                 let cond_mode = match pb::CondMode::try_from(i.cond_mode) {
                     Ok(pb::CondMode::Unit) => "unit",
                     Ok(pb::CondMode::Raw) => "raw",
@@ -88,7 +92,8 @@ impl Generator {
     pub fn rollout(&mut self, specs: Vec<RolloutSpec>) -> anyhow::Result<Vec<Vec<Frame>>> {
         match self {
             Generator::Local(wm) => Ok(wm.rollout(specs, |_, _, _| {})?),
-            Generator::Remote { remote, rt } => {
+            Generator::Remote(c) => {
+                let Connection { remote, rt } = &mut **c;
                 let requests = specs
                     .into_iter()
                     .map(|s| remote.request(&input(s)))
