@@ -25,6 +25,8 @@ pub enum BenchCommand {
     Serve(crate::bench_serve::ServeBenchArgs),
     /// World-model rollout speed on the CPU backend (and quality against sampler steps).
     Rollout(crate::bench_rollout::RolloutBenchArgs),
+    /// UniT `encode_actions` at the official size, next to the official PyTorch tokenizer.
+    Tokenizer(crate::bench_tokenizer::TokenizerBenchArgs),
 }
 
 #[derive(Args)]
@@ -147,6 +149,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Metrics(args) => args,
         BenchCommand::Tabletop(args) => return crate::bench_tabletop::run(args),
         BenchCommand::Serve(args) => return crate::bench_serve::run(args),
+        BenchCommand::Tokenizer(args) => return crate::bench_tokenizer::run(args),
         BenchCommand::Rollout(args) => return crate::bench_rollout::run(args),
     };
     let (a, b) = frames();

@@ -6,6 +6,7 @@ mod bench;
 mod bench_rollout;
 mod bench_serve;
 mod bench_tabletop;
+mod bench_tokenizer;
 mod data;
 mod demo;
 mod eval;

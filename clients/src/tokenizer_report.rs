@@ -3,8 +3,9 @@
 //! embodiment is the same motion):
 //! - action reconstruction MSE per embodiment (action-only route → codes → action decoder), in
 //!   normalised units over the real (unpadded) action dimensions;
-//! - noise robustness: the same with N(0, σ²) added to the input actions, scored against the
-//!   clean actions, and the relative drift of `before_quant`;
+//! - noise robustness as the paper measures it: the same with Gaussian noise of σ × the global
+//!   action std added to the input actions, scored against the clean actions (ratio noisy/clean),
+//!   and the relative drift of `before_quant`;
 //! - cross-embodiment alignment of paired windows, for raw actions and for each tokenizer's
 //!   `before_quant`: k-NN mixing and paired retrieval, with a PCA scatter (`alignment_pca.png`).
 
@@ -41,7 +42,7 @@ pub struct ReportArgs {
     /// Frames between window starts.
     #[arg(long, default_value_t = 8)]
     stride: usize,
-    /// σ of the Gaussian noise added to the normalised actions.
+    /// Noise level: Gaussian noise of σ × the embodiment's global action std is added.
     #[arg(long, default_value_t = 0.2)]
     noise: f64,
     /// Neighbours of the k-NN mixing score.
@@ -56,6 +57,8 @@ pub struct ReportArgs {
 struct Reconstruction {
     embodiment: String,
     windows: usize,
+    /// Global std of the normalised action values; the noise is σ times this.
+    action_std: f64,
     action_mse: f64,
     noisy_action_mse: f64,
     /// `noisy_action_mse / action_mse`: 1 = the noise is absorbed entirely.
@@ -147,6 +150,18 @@ fn encode(
     let device = Device::flex();
     let a = wmunit_data::UNIFIED_DIM;
     let t = model.config.action_horizon;
+    // The paper's noise: σ × the global standard deviation of the (normalised) action values.
+    let values: Vec<f64> = windows
+        .iter()
+        .flat_map(|w| w.actions.iter().zip(&w.action_mask))
+        .filter(|(_, m)| **m)
+        .map(|(x, _)| f64::from(*x))
+        .collect();
+    let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
+    let action_std = (values.iter().map(|x| (x - mean).powi(2)).sum::<f64>()
+        / values.len().max(1) as f64)
+        .sqrt();
+    let noise = noise * action_std;
     let mut features = Vec::with_capacity(windows.len());
     let (mut se, mut se_noisy, mut n, mut drift) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     for batch in windows.chunks(64) {
@@ -224,6 +239,7 @@ fn encode(
         reconstruction: Reconstruction {
             embodiment: embodiment.into(),
             windows: windows.len(),
+            action_std,
             action_mse: mse,
             noisy_action_mse: noisy_mse,
             noise_ratio: noisy_mse / mse.max(1e-12),

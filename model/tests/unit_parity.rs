@@ -422,30 +422,13 @@ fn gradients_reach_every_trained_part_and_a_step_lowers_the_loss() {
     assert!(last < first, "loss went {first} → {last}");
 }
 
-/// The official configuration (`gr00t_tokenizer_mix_unified_eef_dino.json`, values from the
-/// project's UniT spec) builds a tokenizer with exactly the official parameter count.
+/// The official configuration's sizes (`gr00t_tokenizer_mix_unified_eef_dino.json`, values from
+/// the project's UniT spec, in `model/configs/unit_official_size.json`) build a tokenizer with
+/// exactly the official parameter count.
 #[test]
 fn official_size_has_the_official_parameter_count() {
     use burn::module::Module;
-    let mf = |layers: usize, extra: &str| {
-        format!(
-            r#"{{"hidden_size":1024,"num_hidden_layers":{layers},"num_attention_heads":16,"intermediate_size":3072,"query_num":8,"input_hidden_size":1024{extra}}}"#
-        )
-    };
-    let json = format!(
-        r#"{{"action_horizon":16,"action_dim":128,"state_dim":128,"query_num":8,"hidden_size":1024,
-        "vision_branch_cfg":{{"hidden_size":1024,"query_num":8,"m_former_cfg":{}}},
-        "action_encoder_cfg":{{"action_dim":128,"state_dim":128,"action_horizon":16,"hidden_size":1024,"query_num":8,"max_num_embodiments":30,"num_conv_layers":3,"conv_kernel_size":5,"conv_stride":2,"use_dilation":true,"m_former_cfg":{}}},
-        "fusion_cfg":{{"hidden_size":1024,"query_num":8,"num_layers":4,"num_attention_heads":16,"dropout":0.0}},
-        "vq_cfg":{{"n_e":128,"e_dim":32,"beta":0.25,"stages":[{{"n_e":128,"e_dim":32,"beta":0.5}},{{"n_e":128,"e_dim":32,"beta":0.1}}]}},
-        "vision_decoder_cfg":{{"hidden_size":1024,"num_hidden_layers":12,"num_attention_heads":16,"intermediate_size":3072,"num_patches":256,"query_num":8,"input_hidden_size":1024,"is_io_hidden_states":true}},
-        "action_decoder_cfg":{{"action_dim":128,"action_horizon":16,"hidden_size":1024,"query_num":8,"num_conv_layers":3,"conv_kernel_size":5,"max_num_embodiments":30,"m_former_cfg":{}}},
-        "reconstruction_loss_weights":{{"vision":1.0,"action":1.0,"vq_commitment":1.0}}}}"#,
-        mf(4, r#","max_seq_len":1024"#),
-        mf(4, ""),
-        mf(8, "")
-    );
-    let config = wmunit_model::unit::UnitConfig::from_json(&json).unwrap();
+    let config = wmunit_model::unit::UnitConfig::official_size();
     let model = UnitTokenizer::init(&config, 1024, 256, &Device::flex()).unwrap();
     // Spec §0: 1,373,669,152 in all, 304,368,640 of them DINOv2's (held by the backbone here).
     assert_eq!(model.num_params(), 1_069_300_512);

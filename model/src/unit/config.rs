@@ -200,6 +200,14 @@ impl UnitConfig {
             .unwrap_or_else(|e| panic!("unit_tabletop.json: {e}"))
     }
 
+    /// The official architecture's sizes (`model/configs/unit_official_size.json`: 1024 hidden,
+    /// 30 embodiment slots, over DINOv2-L's 256 × 1024 patch features), for benchmarks.
+    pub fn official_size() -> UnitConfig {
+        // Part of the crate and checked by a test (the official parameter count).
+        UnitConfig::from_json(include_str!("../../configs/unit_official_size.json"))
+            .unwrap_or_else(|e| panic!("unit_official_size.json: {e}"))
+    }
+
     pub fn from_json(text: &str) -> Result<UnitConfig, serde_json::Error> {
         serde_json::from_str(text)
     }
