@@ -235,7 +235,7 @@ fn train_world_models_and_run_the_demos() {
         &std::fs::read_to_string(dir.path().join("demo/metrics.json")).unwrap(),
     )
     .unwrap();
-    assert_eq!(scores.as_array().unwrap().len(), 2);
+    assert_eq!(scores.as_array().unwrap().len(), 3);
     let cross = [
         &["demo", "cross-embodiment", "--raw-checkpoint", raw.as_str()][..],
         &common,

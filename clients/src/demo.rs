@@ -96,6 +96,9 @@ fn load(dir: Option<&Path>, default: &str) -> anyhow::Result<WorldModel> {
         .with_context(|| format!("cannot load the world model at {}", dir.display()))
 }
 
+/// Control episodes are taken this far past the scored ones, so they never overlap.
+const CONTROL_OFFSET: usize = 100_000;
+
 /// The pair of held-out episodes (same scene, same motion) for both embodiments.
 fn episode_pair(index: usize, size: (usize, usize)) -> [wmunit_data::tabletop::Episode; 2] {
     let config = Config {
@@ -221,8 +224,11 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
         common.steps.unwrap_or(info.default_steps),
         common.episode
     );
+    // The control: an unrelated held-out episode's humanoid actions from the same first frame.
+    let [_, unrelated] = episode_pair(common.episode + CONTROL_OFFSET, (info.height, info.width));
+    let control = spec(info.horizon, obs, &unrelated, chunks, common)?;
     let t0 = Instant::now();
-    let videos = wm.rollout(vec![own, cross], |r, c, _| {
+    let videos = wm.rollout(vec![own, cross, control], |r, c, _| {
         if r == 0 {
             eprintln!(
                 "  chunk {}/{chunks} at {:.1} s",
@@ -241,8 +247,14 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
             truth,
             info.fps,
         )?,
+        score(
+            "unrelated humanoid actions (control)",
+            &videos[2],
+            truth,
+            info.fps,
+        )?,
     ];
-    let frames = videos[0].len() * 2;
+    let frames: usize = videos.iter().map(Vec::len).sum();
     print_table("scores against the humanoid's ground-truth video:", &scores);
     write(
         &common.out,
@@ -314,11 +326,22 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
     if pairs.is_empty() {
         bail!("no episode is long enough for one chunk");
     }
+    // The control: another held-out episode's source actions (a different scene and motion)
+    // drive the same first frame. A model that ignores its actions scores the same with them.
+    let controls: Vec<_> = (0..pairs.len())
+        .map(|k| {
+            episode_pair(
+                common.episode + CONTROL_OFFSET + k,
+                (info.height, info.width),
+            )
+        })
+        .collect();
     let mut all = Vec::new();
     for (src, dst) in directions {
         let mut cross_specs = Vec::new();
         let mut own_specs = Vec::new();
-        for pair in &pairs {
+        let mut control_specs = Vec::new();
+        for (pair, control) in pairs.iter().zip(&controls) {
             let (source, target) = (&pair[src], &pair[dst]);
             let s = spec(
                 info.horizon,
@@ -334,6 +357,14 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
                 s.chunks,
                 common,
             )?);
+            let c = spec(
+                info.horizon,
+                &target.frames[0],
+                &control[src],
+                s.chunks,
+                common,
+            )?;
+            control_specs.push(c);
             cross_specs.push(s);
         }
         let runs = [
@@ -341,6 +372,8 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
             ("raw, source actions", true, &cross_specs),
             ("UniT, target's own actions", false, &own_specs),
             ("raw, target's own actions", true, &own_specs),
+            ("UniT, unrelated actions (control)", false, &control_specs),
+            ("raw, unrelated actions (control)", true, &control_specs),
         ];
         let mut videos = Vec::new();
         let mut scores = Vec::new();
