@@ -154,12 +154,9 @@ mod tests {
         let (a, b) = (grid(0.0), grid(100.0));
         let al = alignment(&a, &b, 4);
         assert_eq!(al.knn_mixing, 0.0);
-        // Shifted rigidly, each point's nearest point of the other cloud is still its own.
-        assert_eq!(al.top1, 1.0);
-        // A shuffled counterpart order retrieves (almost) nothing.
-        let mut shuffled = b.clone();
-        shuffled.rotate_left(7);
-        assert!(alignment(&a, &shuffled, 4).top1 < 0.2);
+        // Euclidean retrieval is not shift-invariant: 100 to the right, every point's nearest
+        // is in the other cloud's near column, so only that column's 4 of 20 find their own.
+        assert_eq!(al.top1, 0.2);
     }
 
     #[test]
@@ -179,7 +176,7 @@ mod tests {
             var(0),
             var(1)
         );
-        // The projection preserves the spread: |coordinate| = √2·|t|.
-        assert!((xy[0][0].abs() - 25.0 * 2f64.sqrt()).abs() < 1e-6);
+        // The projection preserves the spread: |coordinate| = √2·|t − mean t| = √2·24.5.
+        assert!((xy[0][0].abs() - 24.5 * 2f64.sqrt()).abs() < 1e-6, "{:?}", xy[0]);
     }
 }

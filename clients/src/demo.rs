@@ -22,6 +22,7 @@ use wmunit_model::wm::{RolloutSpec, WorldModel};
 use wmunit_video::{Frame, Video, write_video};
 
 use crate::generator::Generator;
+use crate::object_position::{position_error, task_colour};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -88,6 +89,10 @@ struct Score {
     psnr_db: f64,
     ssim: f64,
     flow_epe_px: f64,
+    /// Task-object centroid distance to the ground truth's (px; `null` if never found).
+    object_error_px: Option<f64>,
+    /// Fraction of frames showing the object in the ground truth where it is found.
+    object_found: f64,
 }
 
 fn load(dir: Option<&Path>, default: &str) -> anyhow::Result<WorldModel> {
@@ -142,7 +147,13 @@ fn spec(
     })
 }
 
-fn score(panel: &str, frames: &[Frame], truth: &[Frame], fps: f64) -> anyhow::Result<Score> {
+fn score(
+    panel: &str,
+    frames: &[Frame],
+    truth: &[Frame],
+    colour: [f32; 3],
+    fps: f64,
+) -> anyhow::Result<Score> {
     let n = frames.len().min(truth.len());
     let (mut p, mut s) = (0.0, 0.0);
     for (a, b) in frames.iter().zip(truth).take(n) {
@@ -150,11 +161,14 @@ fn score(panel: &str, frames: &[Frame], truth: &[Frame], fps: f64) -> anyhow::Re
         s += ssim_frame(a, b, SsimVariant::Gaussian)?;
     }
     let video = |f: &[Frame]| Video::new(f[..n].to_vec(), fps).map_err(anyhow::Error::msg);
+    let object = position_error(&frames[..n], &truth[..n], colour);
     Ok(Score {
         panel: panel.into(),
         psnr_db: p / n as f64,
         ssim: s / n as f64,
         flow_epe_px: epe_video(&video(frames)?, &video(truth)?)?,
+        object_error_px: object.map(|o| o.mean_px).filter(|e| e.is_finite()),
+        object_found: object.map_or(0.0, |o| o.found),
     })
 }
 
@@ -182,16 +196,32 @@ fn write(out: &Path, name: &str, frames: Vec<Frame>, fps: f64) -> anyhow::Result
     Ok(())
 }
 
+/// The mean of per-episode scores; the object error over the episodes where it was found.
+fn mean_score(panel: &str, per: &[Score]) -> Score {
+    let mean = |f: &dyn Fn(&Score) -> f64| per.iter().map(f).sum::<f64>() / per.len() as f64;
+    let errors: Vec<f64> = per.iter().filter_map(|s| s.object_error_px).collect();
+    Score {
+        panel: panel.into(),
+        psnr_db: mean(&|s| s.psnr_db),
+        ssim: mean(&|s| s.ssim),
+        flow_epe_px: mean(&|s| s.flow_epe_px),
+        object_error_px: (!errors.is_empty())
+            .then(|| errors.iter().sum::<f64>() / errors.len() as f64),
+        object_found: mean(&|s| s.object_found),
+    }
+}
+
 fn print_table(title: &str, scores: &[Score]) {
     println!("{title}");
     println!(
-        "  {:<34} {:>9} {:>7} {:>9}",
-        "panel", "PSNR dB", "SSIM", "EPE px"
+        "  {:<38} {:>9} {:>7} {:>9} {:>10} {:>7}",
+        "panel", "PSNR dB", "SSIM", "EPE px", "object px", "found"
     );
     for s in scores {
+        let object = s.object_error_px.map_or("-".into(), |e| format!("{e:.2}"));
         println!(
-            "  {:<34} {:>9.2} {:>7.4} {:>9.3}",
-            s.panel, s.psnr_db, s.ssim, s.flow_epe_px
+            "  {:<38} {:>9.2} {:>7.4} {:>9.3} {:>10} {:>7.2}",
+            s.panel, s.psnr_db, s.ssim, s.flow_epe_px, object, s.object_found
         );
     }
 }
@@ -239,21 +269,17 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
     })?;
     let gen_seconds = t0.elapsed().as_secs_f64();
     let truth = &humanoid.frames[1..=chunks * info.horizon];
-    let scores = vec![
-        score("humanoid actions (own)", &videos[0], truth, info.fps)?,
-        score(
-            "human actions via UniT (cross)",
-            &videos[1],
-            truth,
-            info.fps,
-        )?,
-        score(
-            "unrelated humanoid actions (control)",
-            &videos[2],
-            truth,
-            info.fps,
-        )?,
+    let colour = task_colour(&humanoid.trajectory.scene);
+    let panels = [
+        "humanoid actions (own)",
+        "human actions via UniT (cross)",
+        "unrelated humanoid actions (control)",
     ];
+    let scores = panels
+        .iter()
+        .zip(&videos)
+        .map(|(panel, v)| score(panel, v, truth, colour, info.fps))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let frames: usize = videos.iter().map(Vec::len).sum();
     print_table("scores against the humanoid's ground-truth video:", &scores);
     write(
@@ -382,15 +408,17 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
             let out = model.rollout(specs.to_vec())?;
             let mut per = Vec::new();
             for (v, pair) in out.iter().zip(&pairs) {
-                per.push(score(panel, v, &pair[dst].frames[1..=v.len()], info.fps)?);
+                let truth = &pair[dst];
+                let colour = task_colour(&truth.trajectory.scene);
+                per.push(score(
+                    panel,
+                    v,
+                    &truth.frames[1..=v.len()],
+                    colour,
+                    info.fps,
+                )?);
             }
-            let mean = |f: fn(&Score) -> f64| per.iter().map(f).sum::<f64>() / per.len() as f64;
-            scores.push(Score {
-                panel: panel.into(),
-                psnr_db: mean(|s| s.psnr_db),
-                ssim: mean(|s| s.ssim),
-                flow_epe_px: mean(|s| s.flow_epe_px),
-            });
+            scores.push(mean_score(panel, &per));
             videos.push(out.into_iter().next().unwrap_or_default());
         }
         let (source, target) = (&pairs[0][src], &pairs[0][dst]);

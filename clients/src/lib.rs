@@ -12,6 +12,7 @@ mod demo;
 mod eval;
 mod eval_server;
 mod generator;
+mod object_position;
 mod remote;
 mod rollout;
 mod serve;

@@ -1,0 +1,114 @@
+//! Object-position error of a generated tabletop video: where the task's object is in each
+//! generated frame against where it is in the ground-truth frame. The object is found the same
+//! way in both (the centroid of the pixels within a colour distance of its known paint colour),
+//! so the detector's own bias cancels; a frame where the object is not found in the generated
+//! video (it faded or was never drawn) counts as a miss, reported apart from the error.
+
+use wmunit_data::tabletop::{COLOURS, Scene, Task};
+use wmunit_video::Frame;
+
+/// Pixels within this RGB distance of the paint colour belong to the object. Shading and blur
+/// move rendered object pixels by tens; the closest two paints (yellow, orange) are 71 apart.
+const COLOUR_RADIUS: f32 = 60.0;
+/// Fewer pixels than this are noise, not an object.
+const MIN_PIXELS: usize = 3;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionError {
+    /// Mean centroid distance in pixels over the frames where both videos show the object.
+    pub mean_px: f64,
+    /// Fraction of the ground-truth frames showing the object whose generated frame shows it too.
+    pub found: f64,
+}
+
+/// The task's object colour (RGB) of a scene.
+pub fn task_colour(scene: &Scene) -> [f32; 3] {
+    let object = match scene.task {
+        Task::PickPlace { object, .. } | Task::Push { object, .. } => object,
+    };
+    COLOURS[scene.objects[object].colour].1
+}
+
+/// Centroid `(x, y)` of the pixels near `colour`, if there are enough of them.
+pub fn centroid(frame: &Frame, colour: [f32; 3]) -> Option<(f64, f64)> {
+    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+    for (x, y, p) in frame.enumerate_pixels() {
+        let d2: f32 = (0..3)
+            .map(|c| (f32::from(p.0[c]) - colour[c]).powi(2))
+            .sum();
+        if d2 <= COLOUR_RADIUS * COLOUR_RADIUS {
+            sx += f64::from(x);
+            sy += f64::from(y);
+            n += 1;
+        }
+    }
+    (n >= MIN_PIXELS).then(|| (sx / n as f64, sy / n as f64))
+}
+
+/// The error of `generated` against `truth` (frame i against frame i); `None` when the object
+/// is never visible in the ground truth.
+pub fn position_error(
+    generated: &[Frame],
+    truth: &[Frame],
+    colour: [f32; 3],
+) -> Option<PositionError> {
+    let (mut sum, mut both, mut visible) = (0.0, 0usize, 0usize);
+    for (g, t) in generated.iter().zip(truth) {
+        let Some((tx, ty)) = centroid(t, colour) else {
+            continue;
+        };
+        visible += 1;
+        if let Some((gx, gy)) = centroid(g, colour) {
+            sum += ((gx - tx).powi(2) + (gy - ty).powi(2)).sqrt();
+            both += 1;
+        }
+    }
+    (visible > 0).then(|| PositionError {
+        mean_px: if both > 0 {
+            sum / both as f64
+        } else {
+            f64::NAN
+        },
+        found: both as f64 / visible as f64,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame_with_square(x0: u32, y0: u32, colour: [u8; 3]) -> Frame {
+        let mut f = Frame::from_pixel(32, 32, image::Rgb([120, 100, 80]));
+        for y in y0..y0 + 4 {
+            for x in x0..x0 + 4 {
+                f.put_pixel(x, y, image::Rgb(colour));
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn finds_the_object_and_measures_its_displacement() {
+        let red = COLOURS[0].1;
+        let paint = [200, 50, 45]; // shaded red, within the radius
+        let truth = vec![
+            frame_with_square(4, 4, paint),
+            frame_with_square(10, 4, paint),
+        ];
+        let generated = vec![
+            frame_with_square(4, 4, paint),
+            frame_with_square(10, 8, paint),
+        ];
+        assert_eq!(centroid(&truth[0], red), Some((5.5, 5.5)));
+        let e = position_error(&generated, &truth, red).unwrap();
+        assert!((e.mean_px - 2.0).abs() < 1e-12, "{e:?}"); // (0 + 4) / 2
+        assert_eq!(e.found, 1.0);
+        // A generated video without the object: every visible frame is a miss.
+        let empty = vec![Frame::from_pixel(32, 32, image::Rgb([120, 100, 80])); 2];
+        let e = position_error(&empty, &truth, red).unwrap();
+        assert_eq!(e.found, 0.0);
+        assert!(e.mean_px.is_nan());
+        // Another colour is not the object.
+        assert_eq!(centroid(&truth[0], COLOURS[2].1), None);
+    }
+}
