@@ -177,6 +177,10 @@ mod tests {
             var(1)
         );
         // The projection preserves the spread: |coordinate| = √2·|t − mean t| = √2·24.5.
-        assert!((xy[0][0].abs() - 24.5 * 2f64.sqrt()).abs() < 1e-6, "{:?}", xy[0]);
+        assert!(
+            (xy[0][0].abs() - 24.5 * 2f64.sqrt()).abs() < 1e-6,
+            "{:?}",
+            xy[0]
+        );
     }
 }

@@ -107,28 +107,48 @@ fn reference_timings(args: &MetricsArgs) -> Option<std::collections::HashMap<Str
     if args.no_reference {
         return None;
     }
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tools/bench_metrics_ref.py");
-    let out = std::process::Command::new(&args.python)
+    let lines = python_json_lines(
+        &args.python,
+        "bench_metrics_ref.py",
+        &[
+            "--repeats".into(),
+            args.repeats.to_string(),
+            "--threads".into(),
+            args.reference_threads.to_string(),
+        ],
+    )?;
+    Some(
+        lines
+            .iter()
+            .filter_map(|v| Some((v["metric"].as_str()?.to_string(), v["median_ms"].as_f64()?)))
+            .collect(),
+    )
+}
+
+/// Runs `tools/<script>` with `python` and returns the JSON lines it printed; `None` (with the
+/// reason on stderr) when it cannot run, so a benchmark goes on without its reference.
+pub(crate) fn python_json_lines(
+    python: &str,
+    script: &str,
+    args: &[String],
+) -> Option<Vec<serde_json::Value>> {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../tools")
+        .join(script);
+    match std::process::Command::new(python)
         .arg(&script)
-        .args([
-            "--repeats",
-            &args.repeats.to_string(),
-            "--threads",
-            &args.reference_threads.to_string(),
-        ])
-        .output();
-    match out {
+        .args(args)
+        .output()
+    {
         Ok(o) if o.status.success() => Some(
             String::from_utf8_lossy(&o.stdout)
                 .lines()
                 .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .filter_map(|v| Some((v["metric"].as_str()?.to_string(), v["median_ms"].as_f64()?)))
                 .collect(),
         ),
         Ok(o) => {
             eprintln!(
-                "reference skipped: `{} {}` failed: {}",
-                args.python,
+                "reference skipped: `{python} {}` failed: {}",
                 script.display(),
                 String::from_utf8_lossy(&o.stderr)
                     .lines()
@@ -138,7 +158,7 @@ fn reference_timings(args: &MetricsArgs) -> Option<std::collections::HashMap<Str
             None
         }
         Err(e) => {
-            eprintln!("reference skipped: cannot run `{}`: {e}", args.python);
+            eprintln!("reference skipped: cannot run `{python}`: {e}");
             None
         }
     }

@@ -49,51 +49,32 @@ struct Row {
 
 fn pytorch(args: &TokenizerBenchArgs) -> Option<Vec<(usize, f64)>> {
     let repo = args.unit_repo.as_ref()?;
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tools/bench_unit_ref.py");
     let batches = args
         .batch
         .iter()
         .map(usize::to_string)
         .collect::<Vec<_>>()
         .join(",");
-    let out = std::process::Command::new(&args.python)
-        .arg(&script)
-        .arg("--unit-repo")
-        .arg(repo)
-        .args([
-            "--batch",
-            &batches,
-            "--repeats",
-            &args.repeats.to_string(),
-            "--threads",
-            &args.reference_threads.to_string(),
-        ])
-        .output();
-    match out {
-        Ok(o) if o.status.success() => Some(
-            String::from_utf8_lossy(&o.stdout)
-                .lines()
-                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .filter_map(|v| Some((v["batch"].as_u64()? as usize, v["median_ms"].as_f64()?)))
-                .collect(),
-        ),
-        Ok(o) => {
-            eprintln!(
-                "PyTorch skipped: `{} {}` failed: {}",
-                args.python,
-                script.display(),
-                String::from_utf8_lossy(&o.stderr)
-                    .lines()
-                    .last()
-                    .unwrap_or("")
-            );
-            None
-        }
-        Err(e) => {
-            eprintln!("PyTorch skipped: cannot run `{}`: {e}", args.python);
-            None
-        }
-    }
+    let lines = crate::bench::python_json_lines(
+        &args.python,
+        "bench_unit_ref.py",
+        &[
+            "--unit-repo".into(),
+            repo.display().to_string(),
+            "--batch".into(),
+            batches,
+            "--repeats".into(),
+            args.repeats.to_string(),
+            "--threads".into(),
+            args.reference_threads.to_string(),
+        ],
+    )?;
+    Some(
+        lines
+            .iter()
+            .filter_map(|v| Some((v["batch"].as_u64()? as usize, v["median_ms"].as_f64()?)))
+            .collect(),
+    )
 }
 
 pub fn run(args: TokenizerBenchArgs) -> anyhow::Result<()> {
