@@ -111,11 +111,14 @@ fn train_and_resume() {
         assert!(r["action_mse"].as_f64().unwrap() > 0.0, "{r}");
         assert_eq!(r["noise_ratio"].as_f64().unwrap(), 1.0, "{r}");
         assert_eq!(r["feature_drift"].as_f64().unwrap(), 0.0, "{r}");
+        let vision = r["vision_loss"].as_f64().unwrap();
+        assert!(vision > 0.0 && vision <= 2.0, "{r}");
     }
     let noisy = report("0.5", "report1");
     for r in noisy["tokenizers"][0]["reconstruction"].as_array().unwrap() {
+        // The features move; the codes (and so the decoded actions) may absorb the noise.
         assert!(r["feature_drift"].as_f64().unwrap() > 0.0, "{r}");
-        assert_ne!(r["noise_ratio"].as_f64().unwrap(), 1.0, "{r}");
+        assert!(r["noisy_action_mse"].as_f64().unwrap().is_finite(), "{r}");
     }
     // One dataset is not a pair.
     assert_ne!(

@@ -1,4 +1,5 @@
-//! `wmunit eval`: the batch evaluation job, and `wmunit eval merge` for sharded runs.
+//! `wmunit eval`: the batch evaluation job, `wmunit eval merge` for sharded runs and
+//! `wmunit eval compare` for paired comparisons of two reports.
 
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
@@ -11,7 +12,7 @@ use wmunit_metrics::eval::{self, EvalConfig, EvalReport, Metric};
 #[command(args_conflicts_with_subcommands = true)]
 pub struct EvalArgs {
     #[command(subcommand)]
-    merge: Option<EvalSub>,
+    sub: Option<EvalSub>,
     /// Folder of predicted videos (files or folders of frames).
     #[arg(long)]
     pred: Option<PathBuf>,
@@ -49,6 +50,51 @@ enum EvalSub {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
+    /// Paired comparison of two reports of the same videos: per metric, the mean per-video
+    /// difference A − B with its 95% CI and the videos A wins.
+    Compare {
+        a: PathBuf,
+        b: PathBuf,
+        /// Also write the comparison as JSON.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn read_report(path: &PathBuf) -> anyhow::Result<EvalReport> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str::<EvalReport>(&text)
+        .with_context(|| format!("{}: not a report of `wmunit eval`", path.display()))
+}
+
+fn compare(a: &PathBuf, b: &PathBuf, out: Option<&PathBuf>) -> anyhow::Result<()> {
+    let rows = wmunit_metrics::compare::compare(&read_report(a)?, &read_report(b)?);
+    if rows.is_empty() {
+        bail!(
+            "{} and {} share no scored video (rows are paired by video name)",
+            a.display(),
+            b.display()
+        );
+    }
+    println!("A = {}\nB = {}", a.display(), b.display());
+    println!(
+        "  {:<18} {:>6} {:>10} {:>10} {:>18} {:>9}",
+        "metric", "videos", "A", "B", "A − B (95% CI)", "A better"
+    );
+    for r in &rows {
+        println!(
+            "  {:<18} {:>6} {:>10.4} {:>10.4} {:>9.4} ± {:<6.4} {:>9}",
+            r.metric, r.videos, r.mean_a, r.mean_b, r.mean_difference, r.ci95, r.a_better
+        );
+    }
+    if let Some(path) = out {
+        crate::write_atomic(
+            path,
+            (serde_json::to_string_pretty(&rows)? + "\n").as_bytes(),
+        )?;
+    }
+    Ok(())
 }
 
 fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
@@ -108,19 +154,17 @@ fn print_summary(report: &EvalReport) {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    if let Some(EvalSub::Merge { parts, out, csv }) = args.merge {
-        let reports = parts
-            .iter()
-            .map(|p| {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("cannot read {}", p.display()))?;
-                serde_json::from_str::<EvalReport>(&text).with_context(|| {
-                    format!("{}: not a shard report of `wmunit eval`", p.display())
-                })
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        let merged = eval::merge(&reports)?;
-        return emit(&merged, out.as_ref(), csv.as_ref());
+    match args.sub {
+        Some(EvalSub::Merge { parts, out, csv }) => {
+            let reports = parts
+                .iter()
+                .map(read_report)
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let merged = eval::merge(&reports)?;
+            return emit(&merged, out.as_ref(), csv.as_ref());
+        }
+        Some(EvalSub::Compare { a, b, out }) => return compare(&a, &b, out.as_ref()),
+        None => {}
     }
     let config = EvalConfig {
         metrics: Metric::parse_list(&args.metrics)?,
@@ -133,7 +177,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     let (Some(pred), Some(reference)) = (args.pred, args.reference) else {
         bail!(
-            "wmunit eval needs --pred DIR and --ref DIR, or --server URL and --data DIR (or the `merge` subcommand)"
+            "wmunit eval needs --pred DIR and --ref DIR, or --server URL and --data DIR (or the `merge` or `compare` subcommand)"
         );
     };
     let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());

@@ -1,17 +1,38 @@
 //! Object-position error of a generated tabletop video: where the task's object is in each
 //! generated frame against where it is in the ground-truth frame. The object is found the same
-//! way in both (the centroid of the pixels within a colour distance of its known paint colour),
-//! so the detector's own bias cancels; a frame where the object is not found in the generated
+//! way in both (the centroid of the pixels whose colour is the known paint at some shade), so
+//! the detector's own bias cancels; a frame where the object is not found in the generated
 //! video (it faded or was never drawn) counts as a miss, reported apart from the error.
 
 use wmunit_data::tabletop::{COLOURS, Scene, Task};
 use wmunit_video::Frame;
 
-/// Pixels within this RGB distance of the paint colour belong to the object. Shading and blur
-/// move rendered object pixels by tens; the closest two paints (yellow, orange) are 71 apart.
-const COLOUR_RADIUS: f32 = 60.0;
+/// A pixel is the object's when its colour points the paint's way in RGB (cosine at least this:
+/// anti-aliasing against the 0.55× darker outline and blur scale the paint, they hardly turn it;
+/// the table woods and skin tones are at most 0.98 from any paint; the human's red and navy
+/// sleeves are not, so in human videos they count towards red and blue objects) ...
+const MIN_COSINE: f32 = 0.985;
+/// ... at a shade between these fractions of the paint's brightness ...
+const SHADE: (f32, f32) = (0.45, 1.15);
+/// ... and is saturated ((max − min) / max; greys and woods are below).
+const MIN_SATURATION: f32 = 0.45;
 /// Fewer pixels than this are noise, not an object.
 const MIN_PIXELS: usize = 3;
+
+fn is_paint(p: [u8; 3], paint: [f32; 3]) -> bool {
+    let p = p.map(f32::from);
+    let norm = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let (np, nc) = (norm(p), norm(paint));
+    if np == 0.0 {
+        return false;
+    }
+    let cos = (p[0] * paint[0] + p[1] * paint[1] + p[2] * paint[2]) / (np * nc);
+    let max = p[0].max(p[1]).max(p[2]);
+    let min = p[0].min(p[1]).min(p[2]);
+    cos >= MIN_COSINE
+        && (SHADE.0..=SHADE.1).contains(&(np / nc))
+        && (max - min) / max >= MIN_SATURATION
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PositionError {
@@ -29,14 +50,11 @@ pub fn task_colour(scene: &Scene) -> [f32; 3] {
     COLOURS[scene.objects[object].colour].1
 }
 
-/// Centroid `(x, y)` of the pixels near `colour`, if there are enough of them.
+/// Centroid `(x, y)` of the pixels of paint `colour`, if there are enough of them.
 pub fn centroid(frame: &Frame, colour: [f32; 3]) -> Option<(f64, f64)> {
     let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
     for (x, y, p) in frame.enumerate_pixels() {
-        let d2: f32 = (0..3)
-            .map(|c| (f32::from(p.0[c]) - colour[c]).powi(2))
-            .sum();
-        if d2 <= COLOUR_RADIUS * COLOUR_RADIUS {
+        if is_paint(p.0, colour) {
             sx += f64::from(x);
             sy += f64::from(y);
             n += 1;
@@ -90,7 +108,7 @@ mod tests {
     #[test]
     fn finds_the_object_and_measures_its_displacement() {
         let red = COLOURS[0].1;
-        let paint = [200, 50, 45]; // shaded red, within the radius
+        let paint = [150, 35, 30]; // red at three quarters of its brightness
         let truth = vec![
             frame_with_square(4, 4, paint),
             frame_with_square(10, 4, paint),
@@ -108,7 +126,8 @@ mod tests {
         let e = position_error(&empty, &truth, red).unwrap();
         assert_eq!(e.found, 0.0);
         assert!(e.mean_px.is_nan());
-        // Another colour is not the object.
+        // Another paint, and the table's brown, are not the object.
         assert_eq!(centroid(&truth[0], COLOURS[2].1), None);
+        assert!(!is_paint([120, 100, 80], red) && !is_paint([178, 134, 86], COLOURS[5].1));
     }
 }

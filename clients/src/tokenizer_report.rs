@@ -6,6 +6,8 @@
 //! - noise robustness as the paper measures it: the same with Gaussian noise of σ × the global
 //!   action std added to the input actions, scored against the clean actions (ratio noisy/clean),
 //!   and the relative drift of `before_quant`;
+//! - cross-reconstruction from the action-only tokens: how well they predict the goal frame's
+//!   visual features (1 − cos), the visual anchoring an action-only tokenizer lacks;
 //! - cross-embodiment alignment of paired windows, for raw actions and for each tokenizer's
 //!   `before_quant`: k-NN mixing and paired retrieval, with a PCA scatter (`alignment_pca.png`).
 
@@ -17,7 +19,13 @@ use clap::Args;
 use serde::Serialize;
 use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, Window, WindowConfig};
+use wmunit_model::unit::alexnet::AlexNet;
+use wmunit_model::unit::backbone::VisualBackbone;
+use wmunit_model::unit::vision_decoder::cosine_loss;
 use wmunit_model::unit::{Presence, TokenizerInput, UnitTokenizer};
+use wmunit_video::Frame;
+
+use crate::train::images_to_tensor;
 
 use crate::alignment::{Alignment, alignment, pca2};
 
@@ -65,6 +73,10 @@ struct Reconstruction {
     noise_ratio: f64,
     /// Mean ‖bq(noisy) − bq(clean)‖ / ‖bq(clean)‖.
     feature_drift: f64,
+    /// Cross-reconstruction from the action-only tokens: 1 − cos between the vision decoder's
+    /// prediction of the goal frame's features and the real ones (0 = exact, 1 = unrelated).
+    /// Only for tokenizers over the shipped AlexNet trunk.
+    vision_loss: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -142,6 +154,7 @@ fn tensor3(values: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> {
 
 fn encode(
     model: &UnitTokenizer,
+    backbone: Option<&AlexNet>,
     embodiment: &str,
     windows: &[&Window],
     noise: f64,
@@ -164,6 +177,8 @@ fn encode(
     let noise = noise * action_std;
     let mut features = Vec::with_capacity(windows.len());
     let (mut se, mut se_noisy, mut n, mut drift) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut vision = 0.0f64;
+    let image_size = model.config.backbone_cfg.image_size.unwrap_or(128) as u32;
     for batch in windows.chunks(64) {
         let b = batch.len();
         let clean: Vec<f32> = batch.iter().flat_map(|w| w.actions.clone()).collect();
@@ -193,7 +208,9 @@ fn encode(
                 .as_slice(),
             &device,
         );
-        let run = |actions: &[f32]| -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
+        let run = |actions: &[f32],
+                   with_vision: bool|
+         -> anyhow::Result<(Vec<f32>, Vec<f32>, f64)> {
             let input = TokenizerInput {
                 actions: tensor3(actions.to_vec(), [b, t, a], &device),
                 state: state.clone(),
@@ -203,16 +220,30 @@ fn encode(
                 goal_features: None,
             };
             let out = model.tokenize(&input)?;
+            let vision_rows = match backbone {
+                Some(net) if with_vision => {
+                    let feats = |pick: &dyn Fn(&Window) -> &Frame| {
+                        let frames: Vec<&Frame> = batch.iter().map(|w| pick(w)).collect();
+                        net.features(images_to_tensor(&frames, image_size, &device))
+                    };
+                    let up = model.project(out.quantized.quantized.clone());
+                    let pred = model.vision_decoder.forward(feats(&|w| &w.obs), up);
+                    let loss = cosine_loss(pred, feats(&|w| &w.goal));
+                    f64::from(loss.sum().into_scalar::<f32>())
+                }
+                _ => 0.0,
+            };
             let recon = model.decode_actions(out.quantized.indices, state.clone(), ids.clone())?;
             let v = |x: Tensor<3>| {
                 x.into_data()
                     .try_into_vec_as::<f32>()
                     .map_err(|e| anyhow::anyhow!("{e:?}"))
             };
-            Ok((v(out.before_quant)?, v(recon)?))
+            Ok((v(out.before_quant)?, v(recon)?, vision_rows))
         };
-        let (bq, recon) = run(&clean)?;
-        let (bq_noisy, recon_noisy) = run(&noisy)?;
+        let (bq, recon, v) = run(&clean, true)?;
+        let (bq_noisy, recon_noisy, _) = run(&noisy, false)?;
+        vision += v;
         for i in 0..clean.len() {
             if mask[i] {
                 se += f64::from(recon[i] - clean[i]).powi(2);
@@ -244,7 +275,17 @@ fn encode(
             noisy_action_mse: noisy_mse,
             noise_ratio: noisy_mse / mse.max(1e-12),
             feature_drift: drift / windows.len().max(1) as f64,
+            vision_loss: backbone.map(|_| vision / windows.len().max(1) as f64),
         },
+    })
+}
+
+/// The shipped AlexNet trunk, when the tokenizer's config names it as its visual backbone.
+fn backbone_of(model: &UnitTokenizer) -> anyhow::Result<Option<AlexNet>> {
+    let kind = model.config.backbone_cfg.vision_model_type.as_deref();
+    Ok(match kind {
+        Some("alexnet_lpips") => Some(AlexNet::shipped(&Device::flex())?),
+        _ => None,
     })
 }
 
@@ -319,9 +360,17 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
             raw = Some([flat(&chosen[0]), flat(&chosen[1])]);
         }
         let mut rng = Rng::derive(args.seed, "tokenizer-report-noise", 0);
+        let backbone = backbone_of(&model)?;
         let mut encoded = Vec::new();
         for (s, ws) in sources.iter().zip(&chosen) {
-            encoded.push(encode(&model, &s.embodiment, ws, args.noise, &mut rng)?);
+            encoded.push(encode(
+                &model,
+                backbone.as_ref(),
+                &s.embodiment,
+                ws,
+                args.noise,
+                &mut rng,
+            )?);
         }
         let al = alignment(&encoded[0].features, &encoded[1].features, args.knn);
         pca_sets.push([encoded[0].features.clone(), encoded[1].features.clone()]);
@@ -384,18 +433,19 @@ fn print(report: &Report, sources: &[Source; 2]) {
         row(&t.checkpoint, &t.alignment);
     }
     println!(
-        "  {:<40} {:>10} {:>10} {:>8} {:>8}",
-        "reconstruction", "MSE", "noisy MSE", "ratio", "drift"
+        "  {:<40} {:>10} {:>10} {:>8} {:>8} {:>8}",
+        "reconstruction", "MSE", "noisy MSE", "ratio", "drift", "vision"
     );
     for t in &report.tokenizers {
         for r in &t.reconstruction {
             println!(
-                "  {:<40} {:>10.5} {:>10.5} {:>8.3} {:>8.3}",
+                "  {:<40} {:>10.5} {:>10.5} {:>8.3} {:>8.3} {:>8}",
                 format!("{} on {}", t.checkpoint, r.embodiment),
                 r.action_mse,
                 r.noisy_action_mse,
                 r.noise_ratio,
-                r.feature_drift
+                r.feature_drift,
+                r.vision_loss.map_or("-".into(), |v| format!("{v:.4}"))
             );
         }
     }

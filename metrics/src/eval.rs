@@ -196,7 +196,7 @@ pub struct VideoRow {
 }
 
 impl VideoRow {
-    fn values(&self) -> [(&'static str, Option<f64>); 5] {
+    pub fn values(&self) -> [(&'static str, Option<f64>); 5] {
         [
             ("psnr", self.psnr),
             ("ssim_gaussian", self.ssim_gaussian),
