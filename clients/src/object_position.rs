@@ -106,6 +106,29 @@ mod tests {
     }
 
     #[test]
+    fn finds_the_task_object_in_rendered_benchmark_frames() {
+        use wmunit_data::tabletop::{Config, Kind, Split, generate};
+        let config = Config {
+            height: 64,
+            width: 64,
+            ..Config::default()
+        };
+        for index in 0..4 {
+            for kind in [Kind::Human, Kind::Humanoid] {
+                let ep = generate(0, Split::Test, index, kind, &config);
+                let colour = task_colour(&ep.trajectory.scene);
+                let e = position_error(&ep.frames, &ep.frames, colour).unwrap();
+                // Against itself: seen wherever visible, at zero distance.
+                assert_eq!((e.found, e.mean_px), (1.0, 0.0), "episode {index} {kind:?}");
+                assert!(
+                    centroid(&ep.frames[0], colour).is_some(),
+                    "episode {index} {kind:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn finds_the_object_and_measures_its_displacement() {
         let red = COLOURS[0].1;
         let paint = [150, 35, 30]; // red at three quarters of its brightness
