@@ -362,6 +362,11 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
             )
         })
         .collect();
+    // The tokenized model's name in the tables: UniT, or the action-only tokenizer baseline.
+    let tokenized = match info.cond_mode.as_str() {
+        "unit" => "UniT".to_string(),
+        other => other.to_string(),
+    };
     let mut all = Vec::new();
     for (src, dst) in directions {
         let mut cross_specs = Vec::new();
@@ -394,16 +399,17 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
             cross_specs.push(s);
         }
         let runs = [
-            ("UniT, source actions", false, &cross_specs),
-            ("raw, source actions", true, &cross_specs),
-            ("UniT, target's own actions", false, &own_specs),
-            ("raw, target's own actions", true, &own_specs),
-            ("UniT, unrelated actions (control)", false, &control_specs),
-            ("raw, unrelated actions (control)", true, &control_specs),
+            ("source actions", false, &cross_specs),
+            ("source actions", true, &cross_specs),
+            ("target's own actions", false, &own_specs),
+            ("target's own actions", true, &own_specs),
+            ("unrelated actions (control)", false, &control_specs),
+            ("unrelated actions (control)", true, &control_specs),
         ];
         let mut videos = Vec::new();
         let mut scores = Vec::new();
-        for (panel, is_raw, specs) in runs {
+        for (actions, is_raw, specs) in runs {
+            let panel = &format!("{}, {actions}", if is_raw { "raw" } else { &tokenized });
             let model = if is_raw { &mut raw } else { &mut unit };
             let out = model.rollout(specs.to_vec())?;
             let mut per = Vec::new();
@@ -445,7 +451,7 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
             info.fps,
         )?;
         println!(
-            "wrote {}/{name}.mp4 (source reference | UniT | raw | ground-truth counterfactual)",
+            "wrote {}/{name}.mp4 (source reference | {tokenized} | raw | ground-truth counterfactual)",
             common.out.display()
         );
         all.push(
