@@ -2,9 +2,10 @@
 //! benchmark's generator (no dataset needed). The default demo rolls the humanoid out from its
 //! first frame with its own actions and, next to it, with the *human* performing the same motion
 //! (conditioning through UniT); both are scored against the humanoid's ground-truth video, which is
-//! the exact counterfactual of the human episode. `demo cross-embodiment` compares UniT with raw
-//! actions in both directions, in-process or against running servers (`--server`,
-//! `--raw-server`).
+//! the exact counterfactual of the human episode. A third rollout with an unrelated episode's
+//! actions is the control (a model that ignores its actions scores the same with them).
+//! `demo cross-embodiment` compares UniT with raw actions in both directions, in-process or
+//! against running servers (`--server`, `--raw-server`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
