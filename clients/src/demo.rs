@@ -307,9 +307,7 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
 fn generator(server: Option<&str>, dir: Option<&Path>, default: &str) -> anyhow::Result<Generator> {
     match server {
         Some(url) => Generator::remote(url),
-        None => {
-            Generator::local(&dir.map_or_else(|| weights_dir().join(default), Path::to_path_buf))
-        }
+        None => Ok(Generator::Local(Box::new(load(dir, default)?))),
     }
 }
 

@@ -2,12 +2,10 @@
 //! Both take the engine's `RolloutSpec`s and return the generated frames (without the
 //! observation), so a demo is written once for either.
 
-use std::path::Path;
-
-use anyhow::{Context, bail};
-use burn::tensor::Device;
+use anyhow::bail;
 use wmunit_model::wm::{RolloutSpec, WorldModel};
 use wmunit_proto::v1 as pb;
+use wmunit_server::convert::cond_mode_from_pb;
 use wmunit_video::Frame;
 
 use crate::remote::{Observation, Remote, RolloutInput};
@@ -36,13 +34,6 @@ pub struct Connection {
 }
 
 impl Generator {
-    /// Loads the checkpoint at `dir` on the CPU backend.
-    pub fn local(dir: &Path) -> anyhow::Result<Generator> {
-        let wm = WorldModel::load(dir, &Device::flex())
-            .with_context(|| format!("cannot load the world model at {}", dir.display()))?;
-        Ok(Generator::Local(Box::new(wm)))
-    }
-
     /// Connects to the server at `url`.
     pub fn remote(url: &str) -> anyhow::Result<Generator> {
         let rt = tokio::runtime::Builder::new_current_thread()
@@ -66,17 +57,17 @@ impl Generator {
             }
             Generator::Remote(c) => {
                 let i = &c.remote.info;
-                let cond_mode = match pb::CondMode::try_from(i.cond_mode) {
-                    Ok(pb::CondMode::Unit) => "unit",
-                    Ok(pb::CondMode::Raw) => "raw",
-                    Ok(pb::CondMode::ActionTokenizer) => "action-tokenizer",
-                    _ => bail!(
+                let Some(cond_mode) = pb::CondMode::try_from(i.cond_mode)
+                    .ok()
+                    .and_then(cond_mode_from_pb)
+                else {
+                    bail!(
                         "the server reports an unknown condition mode {}",
                         i.cond_mode
-                    ),
+                    );
                 };
                 GeneratorInfo {
-                    cond_mode: cond_mode.into(),
+                    cond_mode: cond_mode.as_str().into(),
                     height: i.height as usize,
                     width: i.width as usize,
                     horizon: i.horizon as usize,

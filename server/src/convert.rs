@@ -63,7 +63,8 @@ pub fn cond_mode_to_pb(m: CondMode) -> pb::CondMode {
     }
 }
 
-fn cond_mode_from_pb(m: pb::CondMode) -> Option<CondMode> {
+/// The engine's mode for a wire mode (`None` for UNSPECIFIED).
+pub fn cond_mode_from_pb(m: pb::CondMode) -> Option<CondMode> {
     match m {
         pb::CondMode::Unspecified => None,
         pb::CondMode::Unit => Some(CondMode::Unit),
