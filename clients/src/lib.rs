@@ -9,6 +9,7 @@ mod bench_tabletop;
 mod bench_tokenizer;
 mod data;
 mod demo;
+mod device;
 mod eval;
 mod eval_server;
 mod generator;

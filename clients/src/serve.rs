@@ -12,7 +12,6 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
-use burn::tensor::Device;
 use clap::Args;
 use tracing::info;
 use wmunit_model::wm::WorldModel;
@@ -52,28 +51,8 @@ pub struct ServeArgs {
     shutdown_grace_s: f64,
 }
 
-/// The burn device named on the command line.
-pub fn device(name: &str) -> anyhow::Result<Device> {
-    match name {
-        "cpu" | "flex" => Ok(Device::flex()),
-        "wgpu" | "gpu" => {
-            #[cfg(feature = "wgpu")]
-            {
-                Ok(Device::default())
-            }
-            #[cfg(not(feature = "wgpu"))]
-            {
-                bail!(
-                    "--device wgpu: this wmunit was built without the `wgpu` feature (cargo build -p wmunit-cli --features wgpu)"
-                )
-            }
-        }
-        other => bail!("--device `{other}`: expected cpu or wgpu"),
-    }
-}
-
 pub fn load_model(checkpoint: &Path, device_name: &str) -> anyhow::Result<WorldModel> {
-    let device = device(device_name)?;
+    let device = crate::device::device(device_name)?;
     WorldModel::load(checkpoint, &device)
         .with_context(|| format!("cannot load the world model from {}", checkpoint.display()))
 }

@@ -61,6 +61,9 @@ pub struct TokenizerArgs {
     /// route, vision reconstruction weight 0, so nothing anchors its codes to vision.
     #[arg(long)]
     action_only: bool,
+    /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -192,7 +195,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let plain = Device::flex();
+    let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
     let backbone = AlexNet::shipped(&plain)?;
     let probe = backbone.features(images_to_tensor(

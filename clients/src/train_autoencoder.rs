@@ -40,6 +40,9 @@ pub struct AutoencoderArgs {
     /// Latent channels (spatial factor 8 with the default three levels).
     #[arg(long, default_value_t = 8)]
     latent_channels: usize,
+    /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -106,7 +109,8 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
         bail!("no training episodes (each dataset needs at least 2 episodes: one is held out)");
     }
     let size = train[0].frames[0].dimensions();
-    let device = Device::flex().autodiff();
+    let plain = crate::device::device(&args.device)?;
+    let device = plain.clone().autodiff();
     let config = AutoencoderConfig {
         latent_channels: args.latent_channels,
         ..AutoencoderConfig::default()
@@ -155,7 +159,7 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
         }
         if step % args.save_every == 0 || step == args.steps {
             let mut valid = model.valid();
-            let report = evaluate(&valid, &eval_frames, &Device::flex(), step)?;
+            let report = evaluate(&valid, &eval_frames, &plain, step)?;
             if step == args.steps {
                 // Unit-variance latents for the diffusion model.
                 valid.config.latent_scale = 1.0 / report.latent_std.max(1e-6);

@@ -91,6 +91,9 @@ pub struct WmArgs {
     /// Continue from `--out`'s last checkpoint (weights, EMA and step; Adam's moments restart).
     #[arg(long)]
     resume: bool,
+    /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 const STATE_FILE: &str = "train_state.json";
@@ -288,7 +291,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         bail!("--batch, --steps and --horizon must be positive");
     }
     let cond = CondMode::parse(&args.cond).context("--cond")?;
-    let plain = Device::flex();
+    let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
     let autoencoder = Autoencoder::load(&args.autoencoder, &plain)?;
     let tokenizer = match (&args.tokenizer, cond.uses_tokenizer()) {
