@@ -99,14 +99,49 @@ fn ssim_rows(
     end: usize,
 ) -> f64 {
     let g = variant.window();
-    let taps = g.len();
-    let cov_norm = variant.cov_norm(taps);
-    let (c1, c2) = (K1 * K1, K2 * K2);
-    let ow = w - (taps - 1);
+    let cov_norm = variant.cov_norm(g.len());
+    // The window length as a constant lets the compiler unroll the taps and vectorise across
+    // pixels, with every partial sum in a register.
+    match g.len() {
+        11 => ssim_rows_n::<11>(x, y, w, &g, cov_norm, start, end),
+        7 => ssim_rows_n::<7>(x, y, w, &g, cov_norm, start, end),
+        n => unreachable!("no SSIM window has {n} taps"),
+    }
+}
 
-    // Horizontal pass of the five moments, interior columns only, into a ring of the last `taps`
-    // rows: the working set stays in cache, and each image row is filtered once.
-    let mut ring = vec![0.0f64; 5 * taps * ow];
+/// `dst[i] = Σ_k g[k]·taps[k][i]` for a symmetric window `g`, folded as
+/// `g[R]·taps[R][i] + Σ_{k<R} g[k]·(taps[k][i] + taps[T−1−k][i])`: half the multiplications.
+/// The horizontal pass passes shifted views of one row, the vertical pass `T` rows.
+#[inline(always)]
+fn filter_symmetric<const T: usize>(g: &[f64; T], taps: [&[f64]; T], dst: &mut [f64]) {
+    let n = dst.len();
+    let taps = taps.map(|t| &t[..n]);
+    let r = T / 2;
+    for (i, d) in dst.iter_mut().enumerate() {
+        let mut acc = g[r] * taps[r][i];
+        for k in 0..r {
+            acc += g[k] * (taps[k][i] + taps[T - 1 - k][i]);
+        }
+        *d = acc;
+    }
+}
+
+fn ssim_rows_n<const T: usize>(
+    x: &[f64],
+    y: &[f64],
+    w: usize,
+    window: &[f64],
+    cov_norm: f64,
+    start: usize,
+    end: usize,
+) -> f64 {
+    let g: [f64; T] = window.try_into().expect("window length equals T");
+    let (c1, c2) = (K1 * K1, K2 * K2);
+    let ow = w - (T - 1);
+
+    // Horizontal pass of the five moments (x, y, x², y², xy), interior columns only, into a ring
+    // of the last `T` rows: the working set stays in cache, and each image row is filtered once.
+    let mut ring = vec![0.0f64; 5 * T * ow];
     let mut prod = vec![0.0f64; 3 * w];
     let mut filter_row = |row: usize, out: &mut [f64]| {
         let xr = &x[row * w..(row + 1) * w];
@@ -118,43 +153,36 @@ fn ssim_rows(
             yy[i] = yr[i] * yr[i];
             xy[i] = xr[i] * yr[i];
         }
-        out.iter_mut().for_each(|e| *e = 0.0);
         for (src, dst) in [xr, yr, &*xx, &*yy, &*xy]
             .into_iter()
             .zip(out.chunks_exact_mut(ow))
         {
-            for (k, &gk) in g.iter().enumerate() {
-                for (d, &s) in dst.iter_mut().zip(&src[k..k + ow]) {
-                    *d += gk * s;
-                }
-            }
+            filter_symmetric(&g, std::array::from_fn(|k| &src[k..]), dst);
         }
     };
-    for r in 0..taps - 1 {
-        filter_row(start + r, &mut ring[r * 5 * ow..(r + 1) * 5 * ow]);
+    for k in 0..T - 1 {
+        filter_row(start + k, &mut ring[k * 5 * ow..(k + 1) * 5 * ow]);
     }
     // Vertical pass and the SSIM map, summed row by row.
     let mut total = 0.0f64;
     let mut v = vec![0.0f64; 5 * ow];
+    let mut map = vec![0.0f64; ow];
     for orow in 0..end - start {
-        let newest = (orow + taps - 1) % taps;
+        let newest = (orow + T - 1) % T;
         filter_row(
-            start + orow + taps - 1,
+            start + orow + T - 1,
             &mut ring[newest * 5 * ow..(newest + 1) * 5 * ow],
         );
-        v.iter_mut().for_each(|e| *e = 0.0);
-        for (k, &gk) in g.iter().enumerate() {
-            let slot = (orow + k) % taps;
-            let src = &ring[slot * 5 * ow..(slot + 1) * 5 * ow];
-            for (d, s) in v.iter_mut().zip(src) {
-                *d += gk * s;
-            }
+        for (m, dst) in v.chunks_exact_mut(ow).enumerate() {
+            // The window's rows of moment `m`, oldest first.
+            let rows: [&[f64]; T] =
+                std::array::from_fn(|k| &ring[(((orow + k) % T) * 5 + m) * ow..][..ow]);
+            filter_symmetric(&g, rows, dst);
         }
         let (ux, rest) = v.split_at(ow);
         let (uy, rest) = rest.split_at(ow);
         let (uxx, rest) = rest.split_at(ow);
         let (uyy, uxy) = rest.split_at(ow);
-        let mut row_sum = 0.0;
         for i in 0..ow {
             let vx = cov_norm * (uxx[i] - ux[i] * ux[i]);
             let vy = cov_norm * (uyy[i] - uy[i] * uy[i]);
@@ -163,11 +191,24 @@ fn ssim_rows(
             let a2 = 2.0 * vxy + c2;
             let b1 = ux[i] * ux[i] + uy[i] * uy[i] + c1;
             let b2 = vx + vy + c2;
-            row_sum += (a1 * a2) / (b1 * b2);
+            map[i] = (a1 * a2) / (b1 * b2);
         }
-        total += row_sum;
+        total += lane_sum(&map);
     }
     total
+}
+
+/// Sum in eight interleaved partial sums (vectorisable, and still a fixed order).
+fn lane_sum(values: &[f64]) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let chunks = values.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (l, &x) in lanes.iter_mut().zip(c) {
+            *l += x;
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// skimage's `rgb2gray` luminance.

@@ -270,31 +270,19 @@ struct Dual {
 /// Levels at least this large run their row loops on all cores.
 const PARALLEL_PIXELS: usize = 128 * 128;
 
-/// Runs `f(y, row)` over the rows of `out` (width `w`), in parallel on large images. Each row is
-/// computed independently, so the result does not depend on the split.
-fn for_rows(out: &mut [f32], w: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    if out.len() >= PARALLEL_PIXELS {
-        out.par_chunks_mut(w)
-            .enumerate()
-            .for_each(|(y, row)| f(y, row));
-    } else {
-        out.chunks_mut(w).enumerate().for_each(|(y, row)| f(y, row));
-    }
-}
-
 /// One projection step of the dual variable of `cur` (skimage's `reg_num_iter` loop body):
 /// `p ← (p − dt·∇cur) / (1 + (dt/θ)|∇cur|)` with forward differences (zero on the last row and
 /// column), then `cur ← base − div p` with backward differences and `p = 0` outside.
 fn dual_step(dual: &mut Dual, cur: &mut [f32], base: &[f32], w: usize, h: usize, dt: f32, f1: f32) {
-    let n = w * h;
     // Branch-free inner loops (so they vectorise): the last column and last row, whose forward
     // differences are zero, are handled apart.
     let update = |y: usize, py: &mut [f32], px: &mut [f32], cur: &[f32]| {
         let row = &cur[y * w..(y + 1) * w];
         let step = |p: &mut f32, q: &mut f32, gy: f32, gx: f32| {
-            let norm = 1.0 + f1 * (gy * gy + gx * gx).sqrt();
-            *p = (*p - dt * gy) / norm;
-            *q = (*q - dt * gx) / norm;
+            // One division per pixel instead of two (within 1 ulp of dividing each).
+            let inv = 1.0 / (1.0 + f1 * (gy * gy + gx * gx).sqrt());
+            *p = (*p - dt * gy) * inv;
+            *q = (*q - dt * gx) * inv;
         };
         if y + 1 < h {
             let below = &cur[(y + 1) * w..(y + 2) * w];
@@ -320,19 +308,11 @@ fn dual_step(dual: &mut Dual, cur: &mut [f32], base: &[f32], w: usize, h: usize,
         }
     };
     let cur_ro: &[f32] = cur;
-    if n >= PARALLEL_PIXELS {
-        dual.py
-            .par_chunks_mut(w)
-            .zip(dual.px.par_chunks_mut(w))
-            .enumerate()
-            .for_each(|(y, (py, px))| update(y, py, px, cur_ro));
-    } else {
-        for (y, (py, px)) in dual.py.chunks_mut(w).zip(dual.px.chunks_mut(w)).enumerate() {
-            update(y, py, px, cur_ro);
-        }
+    for (y, (py, px)) in dual.py.chunks_mut(w).zip(dual.px.chunks_mut(w)).enumerate() {
+        update(y, py, px, cur_ro);
     }
     let (py, px) = (&dual.py, &dual.px);
-    for_rows(cur, w, |y, out| {
+    for (y, out) in cur.chunks_mut(w).enumerate() {
         let i0 = y * w;
         let (pyr, pxr, br) = (&py[i0..i0 + w], &px[i0..i0 + w], &base[i0..i0 + w]);
         out[0] = br[0] - (pyr[0] + pxr[0]);
@@ -345,7 +325,7 @@ fn dual_step(dual: &mut Dual, cur: &mut [f32], base: &[f32], w: usize, h: usize,
                 out[x] += up[x];
             }
         }
-    });
+    }
 }
 
 /// One pyramid level of skimage's `_tvl1`.
@@ -413,16 +393,24 @@ fn solve(reference: &Gray, moving: &Gray, mut flow: Flow, params: &Tvl1Params) -
                 first_aux.dx.copy_from_slice(&aux.dx);
                 first_aux.dy.copy_from_slice(&aux.dy);
             }
-            // Regularisation: two projection steps per component.
-            for (comp, dual) in duals.iter_mut().enumerate() {
-                let (base, cur) = match comp {
-                    0 => (&aux.dy, &mut flow.dy),
-                    _ => (&aux.dx, &mut flow.dx),
-                };
+            // Regularisation: two projection steps per component. The components are
+            // independent, so on large levels they run side by side (one task each, rather than
+            // splitting every step's rows across the cores).
+            let [dual_y, dual_x] = &mut duals;
+            let regularise = |dual: &mut Dual, base: &[f32], cur: &mut [f32]| {
                 cur.copy_from_slice(base);
                 for _ in 0..2 {
                     dual_step(dual, cur, base, w, h, dt, f1);
                 }
+            };
+            if n >= PARALLEL_PIXELS {
+                rayon::join(
+                    || regularise(dual_y, &aux.dy, &mut flow.dy),
+                    || regularise(dual_x, &aux.dx, &mut flow.dx),
+                );
+            } else {
+                regularise(dual_y, &aux.dy, &mut flow.dy);
+                regularise(dual_x, &aux.dx, &mut flow.dx);
             }
         }
         let mut change = 0.0f64;
