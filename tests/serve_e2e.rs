@@ -78,6 +78,9 @@ fn chunks_stream_in_order_and_a_seed_fixes_the_frames() {
     let png_chunks = s.rt.block_on(collect(&mut c, req)).unwrap();
     assert_eq!(png_chunks[0].encoding, pb::FrameEncoding::Png as i32);
     assert_eq!(frames(&png_chunks), first);
+    // A rollout counts as completed once its last chunk is handed to the stream, so the client
+    // can read that chunk before the counter moves: wait for it rather than race it.
+    s.wait_for(10, "6 completed rollouts", |m| m.rollouts_completed == 6);
     let m = s.metrics();
     assert_eq!(m.rollouts_completed, 6);
     assert_eq!(m.chunks_generated, 18);
