@@ -1,7 +1,8 @@
 //! `wmunit bench rollout`: speed of the world model on the CPU backend — time to the first chunk,
 //! generated frames per second over a K-chunk rollout, peak memory, and the DiT forward's
 //! achieved GFLOP/s (from its counted multiply-accumulates) against a stated machine peak.
-//! `--sweep` also scores rollouts of held-out episodes at several sampler step counts.
+//! `--sweep` also scores rollouts of held-out episodes at several sampler step counts (PSNR, flow
+//! EPE and FVD against the recorded videos).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -12,6 +13,9 @@ use clap::Args;
 use serde::Serialize;
 use wmunit_data::tabletop::{Config, Kind, Split, generate};
 use wmunit_metrics::epe::epe_video;
+use wmunit_metrics::frechet::Covariance;
+use wmunit_metrics::fvd::{FvdAccumulator, video_features};
+use wmunit_metrics::i3d::{FEATURE_DIM, I3d};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_model::unit::alexnet::weights_dir;
 use wmunit_model::wm::rollout::frame_times;
@@ -47,6 +51,9 @@ struct SweepRow {
     rollouts: usize,
     psnr_db: f64,
     flow_epe_px: f64,
+    /// Biased-covariance FVD of the rollouts' first 16 frames against the recorded videos'. From
+    /// a handful of videos it is dominated by the sample size: compare rows, not other tables.
+    fvd_biased: Option<f64>,
     seconds: f64,
 }
 
@@ -182,6 +189,12 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
     let gflops = 2.0 * macs as f64 / dit_s / 1e9;
 
     let mut sweep = Vec::new();
+    let i3d = match args.sweep.is_empty() {
+        true => None,
+        false => Some(I3d::new(&wmunit_metrics::default_device())?),
+    };
+    // The recorded videos are the same at every sweep point: their I3D features are computed once.
+    let mut truth_features: Option<Vec<[f32; FEATURE_DIM]>> = None;
     for &steps in &args.sweep {
         let t0 = Instant::now();
         let pairs: Vec<_> = (0..args.sweep_episodes)
@@ -189,15 +202,28 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
             .collect();
         let (specs, truths): (Vec<_>, Vec<_>) = pairs.into_iter().unzip();
         let videos = wm.rollout(specs, |_, _, _| {})?;
+        let video = |f: &[wmunit_video::Frame]| {
+            Video::new(f.to_vec(), info.fps).map_err(anyhow::Error::msg)
+        };
+        let i3d = i3d.as_ref().context("I3D is loaded for a sweep")?;
+        let truth_features = match &mut truth_features {
+            Some(f) => f,
+            none => none.insert(
+                truths
+                    .iter()
+                    .map(|gt| Ok(video_features(i3d, &video(gt)?)?))
+                    .collect::<anyhow::Result<Vec<_>>>()?,
+            ),
+        };
         let (mut psnr, mut epe, mut n) = (0.0, 0.0, 0usize);
-        for (v, gt) in videos.iter().zip(&truths) {
+        let mut fvd = FvdAccumulator::default();
+        for ((v, gt), gt_features) in videos.iter().zip(&truths).zip(truth_features.iter()) {
             for (a, b) in v.iter().zip(gt) {
                 psnr += psnr_frame(a, b).min(100.0) / v.len() as f64;
             }
-            let video = |f: &[wmunit_video::Frame]| {
-                Video::new(f.to_vec(), info.fps).map_err(anyhow::Error::msg)
-            };
             epe += epe_video(&video(v)?, &video(gt)?)?;
+            fvd.add_pred(&video_features(i3d, &video(v)?)?)?;
+            fvd.add_reference(gt_features)?;
             n += 1;
         }
         sweep.push(SweepRow {
@@ -205,6 +231,7 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
             rollouts: n,
             psnr_db: psnr / n.max(1) as f64,
             flow_epe_px: epe / n.max(1) as f64,
+            fvd_biased: fvd.distance(Covariance::Biased).ok(),
             seconds: t0.elapsed().as_secs_f64(),
         });
     }
@@ -246,8 +273,16 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
     );
     for r in &report.sweep {
         println!(
-            "  {:>3} steps: PSNR {:.2} dB, flow EPE {:.3} px over {} rollouts ({:.1} s)",
-            r.steps, r.psnr_db, r.flow_epe_px, r.rollouts, r.seconds
+            "  {:>3} steps: PSNR {:.2} dB, flow EPE {:.3} px, FVD {} over {} rollouts ({:.1} s)",
+            r.steps,
+            r.psnr_db,
+            r.flow_epe_px,
+            r.fvd_biased.map_or_else(
+                || "n/a (fewer than 2 videos of 16 frames)".into(),
+                |d| format!("{d:.0}")
+            ),
+            r.rollouts,
+            r.seconds
         );
     }
     if let Some(p) = &args.json {
