@@ -34,7 +34,10 @@ mod tests {
     fn names_the_option_and_the_choices() {
         assert!(device("cpu").is_ok());
         let err = device("tpu").unwrap_err().to_string();
-        assert!(err.contains("--device `tpu`") && err.contains("cpu or wgpu"), "{err}");
+        assert!(
+            err.contains("--device `tpu`") && err.contains("cpu or wgpu"),
+            "{err}"
+        );
     }
 
     #[cfg(not(feature = "wgpu"))]
