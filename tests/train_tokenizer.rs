@@ -3,7 +3,12 @@
 
 #![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
 
+mod common;
+
+use std::path::Path;
 use std::process::ExitCode;
+
+use common::{copy_dir, tensor_bytes};
 
 fn run(args: &[&str]) -> ExitCode {
     wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
@@ -31,7 +36,7 @@ fn train_and_resume() {
         );
     }
     let (out, human, humanoid) = (p("tok"), p("human"), p("humanoid"));
-    let train = |steps: &str, resume: bool| {
+    let train_in = |out: &str, steps: &str, extra: &[&str]| {
         let mut args = vec![
             "train",
             "tokenizer",
@@ -40,7 +45,7 @@ fn train_and_resume() {
             "--data",
             &humanoid,
             "--out",
-            &out,
+            out,
         ];
         args.extend([
             "--steps",
@@ -52,11 +57,11 @@ fn train_and_resume() {
             "--log-every",
             "1",
         ]);
-        if resume {
-            args.push("--resume");
-        }
+        args.extend(extra);
         run(&args)
     };
+    let train =
+        |steps: &str, resume: bool| train_in(&out, steps, if resume { &["--resume"] } else { &[] });
     assert_eq!(train("2", false), ExitCode::SUCCESS);
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("tok/train_state.json")).unwrap(),
@@ -74,6 +79,19 @@ fn train_and_resume() {
     )
     .unwrap();
     assert_eq!(state["step"], 3, "resumed from step 2");
+
+    // Resume is exact: 2 → 4 in one process equals 2 → 3 → 4 in two (AdamW's moments restored).
+    let (a, b) = (p("exact_a"), p("exact_b"));
+    assert_eq!(train_in(&a, "4", &["--stop-at", "2"]), ExitCode::SUCCESS);
+    copy_dir(Path::new(&a), Path::new(&b));
+    assert_eq!(train_in(&a, "4", &["--resume"]), ExitCode::SUCCESS);
+    assert_eq!(
+        train_in(&b, "4", &["--resume", "--stop-at", "3"]),
+        ExitCode::SUCCESS
+    );
+    assert_eq!(train_in(&b, "4", &["--resume"]), ExitCode::SUCCESS);
+    let weights = |d: &str| tensor_bytes(&Path::new(d).join("model.safetensors"));
+    assert_eq!(weights(&a), weights(&b), "resumed run differs");
 
     // The report on the paired episodes: without noise the noisy route is the clean one
     // (ratio 1, no drift); with noise it differs. The baseline slot takes any tokenizer.

@@ -5,10 +5,13 @@
 
 #![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
 
+mod common;
+
 use std::path::Path;
 use std::process::ExitCode;
 
 use burn::tensor::Device;
+use common::{copy_dir, tensor_bytes};
 use wmunit_model::wm::WorldModel;
 use wmunit_server::{RunningServer, ServerConfig};
 
@@ -145,6 +148,27 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(train("unit", &unit, "3", &["--resume"]), ExitCode::SUCCESS);
     let state = std::fs::read_to_string(dir.path().join("wm_unit/train_state.json")).unwrap();
     assert!(state.contains("\"step\": 3"), "{state}");
+    // Resume is exact: 2 → 4 in one process equals 2 → 3 → 4 in two (the optimizer's moments are
+    // restored), and differs once the optimizer state is withheld (so the comparison can fail).
+    let (a, b, c) = (p("exact_a"), p("exact_b"), p("exact_c"));
+    assert_eq!(
+        train("unit", &a, "4", &["--stop-at", "2"]),
+        ExitCode::SUCCESS
+    );
+    copy_dir(Path::new(&a), Path::new(&b));
+    assert_eq!(train("unit", &a, "4", &["--resume"]), ExitCode::SUCCESS);
+    assert_eq!(
+        train("unit", &b, "4", &["--resume", "--stop-at", "3"]),
+        ExitCode::SUCCESS
+    );
+    copy_dir(Path::new(&b), Path::new(&c));
+    std::fs::remove_file(Path::new(&c).join("optimizer.bpk")).unwrap();
+    for d in [&b, &c] {
+        assert_eq!(train("unit", d, "4", &["--resume"]), ExitCode::SUCCESS);
+    }
+    let weights = |d: &str| tensor_bytes(&Path::new(d).join("model.safetensors"));
+    assert_eq!(weights(&a), weights(&b), "resumed run differs");
+    assert_ne!(weights(&a), weights(&c), "fresh moments changed nothing");
     assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
     // WM-Action: an action-only tokenizer (no visual anchoring) conditions the third mode.
     let tok_a = p("tok_action");

@@ -15,6 +15,7 @@ mod eval_server;
 mod generator;
 mod object_position;
 mod remote;
+mod resume;
 mod rollout;
 mod serve;
 mod tokenizer;

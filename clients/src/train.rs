@@ -42,8 +42,12 @@ pub struct TokenizerArgs {
     /// Official-format config.json; default: the tabletop config shipped with the model crate.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Length of the run: the learning-rate schedule (warm-up, cosine decay) spans this many steps.
     #[arg(long, default_value_t = 2000)]
     steps: usize,
+    /// Stop with a checkpoint at this step, keeping the schedule of `--steps`; `--resume` goes on.
+    #[arg(long)]
+    stop_at: Option<usize>,
     #[arg(long, default_value_t = 16)]
     batch: usize,
     #[arg(long, default_value_t = 3e-4)]
@@ -54,7 +58,7 @@ pub struct TokenizerArgs {
     save_every: usize,
     #[arg(long, default_value_t = 20)]
     log_every: usize,
-    /// Continue from the checkpoint in --out (weights and step; the optimizer state restarts).
+    /// Continue from the checkpoint in --out: weights, step and AdamW's moments.
     #[arg(long)]
     resume: bool,
     /// Train an action-only tokenizer (the paper's WM-Action baseline): only the action-only
@@ -204,11 +208,18 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         &plain,
     ));
     let num_patches = probe.dims()[1];
-    let (mut model, mut step) = if args.resume && args.out.join("model.safetensors").is_file() {
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.95)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(1e-5)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
+        .init();
+    let resuming = args.resume && args.out.join("model.safetensors").is_file();
+    let (mut model, mut step) = if resuming {
         let (m, _) = UnitTokenizer::load(&args.out, &device)?;
         let state: TrainState =
             serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
-        eprintln!("resuming {} at step {}", args.out.display(), state.step);
         (m, state.step)
     } else {
         (
@@ -217,19 +228,28 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         )
     };
     model = model.train();
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(0.95)
-        .with_beta_2(0.999)
-        .with_epsilon(1e-8)
-        .with_weight_decay(1e-5)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
-        .init();
+    if resuming {
+        let mut exact = false;
+        // The same weights again, now with the parameter ids the optimizer state is keyed by.
+        if crate::resume::load_weights(&args.out, &mut model)? {
+            (optim, exact) = crate::resume::load_optimizer(&args.out, optim)?;
+        }
+        eprintln!(
+            "resuming {} at step {step} ({})",
+            args.out.display(),
+            match exact {
+                true => "weights and AdamW's moments",
+                false => "no optimizer state in the checkpoint: AdamW's moments restart",
+            }
+        );
+    }
     let window = WindowConfig::default();
     let started = Instant::now();
     let first = step;
     // Codes chosen since the last progress line, per residual-VQ stage.
     let mut usage = CodebookUsage::new(&model.vq.codebook_sizes());
-    while step < args.steps {
+    let end = args.stop_at.unwrap_or(args.steps).min(args.steps);
+    while step < end {
         let mut rng = Rng::derive(args.seed, "tokenizer-batch", step as u64);
         let mut windows = Vec::with_capacity(args.batch);
         for _ in 0..args.batch {
@@ -301,7 +321,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         let grads = GradientsParams::from_grads(total.backward(), &model);
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
         step += 1;
-        if step % args.log_every == 0 || step == args.steps {
+        if step % args.log_every == 0 || step == end {
             let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
             let rate = (step - first) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
@@ -318,7 +338,10 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             );
             usage.reset();
         }
-        if step % args.save_every == 0 || step == args.steps {
+        if step % args.save_every == 0 || step == end {
+            // Resume files first: train_state.json, written last, names a step they hold.
+            std::fs::create_dir_all(&args.out)?;
+            crate::resume::save(&args.out, &model, &optim)?;
             save(
                 &model,
                 &args.out,

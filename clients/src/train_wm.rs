@@ -10,12 +10,14 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
+
+use crate::resume;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
@@ -48,8 +50,12 @@ pub struct WmArgs {
     /// Start from this world-model checkpoint's weights (fine-tuning; same architecture).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Length of the run: the learning-rate schedule (warm-up, cosine decay) spans this many steps.
     #[arg(long, default_value_t = 6000)]
     steps: usize,
+    /// Stop with a checkpoint at this step, keeping the schedule of `--steps`; `--resume` goes on.
+    #[arg(long)]
+    stop_at: Option<usize>,
     #[arg(long, default_value_t = 8)]
     batch: usize,
     #[arg(long, default_value_t = 3e-4)]
@@ -88,7 +94,7 @@ pub struct WmArgs {
     /// Directory caching each dataset's latents (keyed by dataset path and autoencoder weights).
     #[arg(long)]
     latent_cache: Option<PathBuf>,
-    /// Continue from `--out`'s last checkpoint (weights, EMA and step; Adam's moments restart).
+    /// Continue from `--out`'s last checkpoint: weights, EMA, step and AdamW's moments.
     #[arg(long)]
     resume: bool,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
@@ -97,7 +103,8 @@ pub struct WmArgs {
 }
 
 const STATE_FILE: &str = "train_state.json";
-const RAW_FILE: &str = "train_raw.safetensors";
+/// Raw weights as checkpoints before [`resume`] wrote them (no parameter ids, no optimizer).
+const LEGACY_RAW_FILE: &str = "train_raw.safetensors";
 const EVAL_FILE: &str = "eval.jsonl";
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -401,6 +408,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let mut step = 0usize;
     let mut model: Dit = config.dit.init(&device);
     let mut ema: Dit = config.dit.init(&plain);
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(0.99)
+        .with_weight_decay(1e-4)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
+        .init();
     if args.resume && args.out.join(STATE_FILE).is_file() {
         let state: TrainState =
             serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
@@ -411,12 +424,25 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 state.cond
             );
         }
-        model
-            .load_from(&mut SafetensorsStore::from_file(args.out.join(RAW_FILE)))
-            .map_err(|e| anyhow::anyhow!("{}: {e}", args.out.join(RAW_FILE).display()))?;
+        let mut exact = false;
+        if resume::load_weights(&args.out, &mut model)? {
+            (optim, exact) = resume::load_optimizer(&args.out, optim)?;
+        } else {
+            let legacy = args.out.join(LEGACY_RAW_FILE);
+            model
+                .load_from(&mut SafetensorsStore::from_file(&legacy))
+                .map_err(|e| anyhow::anyhow!("{}: {e}", legacy.display()))?;
+        }
         ema = WorldModel::load(&args.out, &plain)?.dit;
         step = state.step;
-        eprintln!("resuming {} at step {step}", args.out.display());
+        eprintln!(
+            "resuming {} at step {step} ({})",
+            args.out.display(),
+            match exact {
+                true => "weights, EMA and AdamW's moments",
+                false => "no optimizer state in the checkpoint: AdamW's moments restart",
+            }
+        );
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         model
@@ -443,12 +469,6 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         cache,
         &plain,
     )?;
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(0.9)
-        .with_beta_2(0.99)
-        .with_weight_decay(1e-4)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
-        .init();
     let (c, lh, lw) = {
         let f = autoencoder.config.spatial_factor();
         (
@@ -463,7 +483,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let first_step = step;
     let mut loss_sum = 0.0;
     let mut loss_n = 0usize;
-    while step < args.steps {
+    let end = args.stop_at.unwrap_or(args.steps).min(args.steps);
+    while step < end {
         let mut rng = Rng::derive(args.seed, "wm-batch", step as u64);
         let b = args.batch;
         let mut latents = Vec::with_capacity(b * (hz + 1) * per);
@@ -519,11 +540,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             loss_sum = 0.0;
             loss_n = 0;
         }
-        if step.is_multiple_of(args.save_every) || step == args.steps {
-            save(&args, &assemble(ema.clone())?, &model, step, cond)?;
+        if step.is_multiple_of(args.save_every) || step == end {
+            save(&args, &assemble(ema.clone())?, &model, &optim, step, cond)?;
         }
-        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == args.steps)
-        {
+        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == end) {
             let wm = assemble(ema.clone())?;
             let report = evaluate(
                 &wm,
@@ -548,15 +568,14 @@ fn save(
     args: &WmArgs,
     wm: &WorldModel,
     raw: &Dit,
+    optim: &ModuleOptimizer,
     step: usize,
     cond: CondMode,
 ) -> anyhow::Result<()> {
     wm.save(&args.out)?;
-    let tmp = args.out.join(".train_raw.partial");
-    raw.valid()
-        .save_into(&mut SafetensorsStore::from_file(&tmp))
-        .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, args.out.join(RAW_FILE))?;
+    resume::save(&args.out, raw, optim)?;
+    // The older weights-only file would be stale next to the new ones.
+    let _ = std::fs::remove_file(args.out.join(LEGACY_RAW_FILE));
     let state = TrainState {
         step,
         seed: args.seed,

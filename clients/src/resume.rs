@@ -1,0 +1,64 @@
+//! What an exact `--resume` needs besides the published checkpoint: the raw (trained, not EMA)
+//! weights *with their parameter ids*, and AdamW's moments, which burn keys by those ids.
+//! Safetensors carries no parameter identity, so both go to burnpack files next to the
+//! checkpoint. A checkpoint from before these files existed resumes with fresh moments (the
+//! trainers say so).
+
+use std::path::Path;
+
+use anyhow::Context;
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use burn::tensor::Bytes;
+
+/// Raw weights with parameter ids.
+pub const RAW_FILE: &str = "train_raw.bpk";
+/// The optimizer state, keyed by the parameter ids of [`RAW_FILE`].
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
+
+/// Writes `out/RAW_FILE` and `out/OPTIMIZER_FILE`, each through a temporary file and a rename.
+pub fn save<M: Module>(out: &Path, raw: &M, optim: &ModuleOptimizer) -> anyhow::Result<()> {
+    let path = out.join(RAW_FILE);
+    let tmp = out.join(".train_raw.bpk.partial");
+    let mut store = BurnpackStore::from_file(&tmp)
+        .auto_extension(false)
+        .overwrite(true);
+    raw.save_into(&mut store)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+    let bytes = optim
+        .into_bytes()
+        .map_err(|e| anyhow::anyhow!("optimizer state: {e}"))?;
+    crate::write_atomic(&out.join(OPTIMIZER_FILE), &bytes)
+}
+
+/// Loads `out/RAW_FILE` into `raw` (weights and parameter ids); `false` where there is none (a
+/// checkpoint written before it).
+pub fn load_weights<M: Module>(out: &Path, raw: &mut M) -> anyhow::Result<bool> {
+    let path = out.join(RAW_FILE);
+    if !path.is_file() {
+        return Ok(false);
+    }
+    let mut store = BurnpackStore::from_file(&path).auto_extension(false);
+    raw.load_from(&mut store)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(true)
+}
+
+/// The optimizer state of `out/OPTIMIZER_FILE` loaded into `optim` (keyed by the parameter ids
+/// [`load_weights`] restored); `optim` unchanged and `false` where there is none.
+pub fn load_optimizer(
+    out: &Path,
+    optim: ModuleOptimizer,
+) -> anyhow::Result<(ModuleOptimizer, bool)> {
+    let path = out.join(OPTIMIZER_FILE);
+    if !path.is_file() {
+        return Ok((optim, false));
+    }
+    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let optim = optim
+        .from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok((optim, true))
+}
