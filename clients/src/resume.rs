@@ -33,32 +33,48 @@ pub fn save<M: Module>(out: &Path, raw: &M, optim: &ModuleOptimizer) -> anyhow::
     crate::write_atomic(&out.join(OPTIMIZER_FILE), &bytes)
 }
 
-/// Loads `out/RAW_FILE` into `raw` (weights and parameter ids); `false` where there is none (a
-/// checkpoint written before it).
-pub fn load_weights<M: Module>(out: &Path, raw: &mut M) -> anyhow::Result<bool> {
+/// What [`restore`] found in a checkpoint directory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Restored {
+    /// No `RAW_FILE` (a checkpoint written before it): the caller loads weights its own way.
+    Nothing,
+    /// Weights and ids, but no optimizer state: AdamW's moments restart.
+    Weights,
+    /// Weights, ids and AdamW's moments: the run continues exactly.
+    Exact,
+}
+
+impl Restored {
+    /// For the trainers' "resuming ..." line.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Restored::Exact => "AdamW's moments restored",
+            _ => "no optimizer state in the checkpoint: AdamW's moments restart",
+        }
+    }
+}
+
+/// Loads `out/RAW_FILE` into `raw` (weights and parameter ids) and then, keyed by those ids,
+/// `out/OPTIMIZER_FILE` into `optim`; each only where the file exists.
+pub fn restore<M: Module>(
+    out: &Path,
+    raw: &mut M,
+    optim: ModuleOptimizer,
+) -> anyhow::Result<(ModuleOptimizer, Restored)> {
     let path = out.join(RAW_FILE);
     if !path.is_file() {
-        return Ok(false);
+        return Ok((optim, Restored::Nothing));
     }
     let mut store = BurnpackStore::from_file(&path).auto_extension(false);
     raw.load_from(&mut store)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(true)
-}
-
-/// The optimizer state of `out/OPTIMIZER_FILE` loaded into `optim` (keyed by the parameter ids
-/// [`load_weights`] restored); `optim` unchanged and `false` where there is none.
-pub fn load_optimizer(
-    out: &Path,
-    optim: ModuleOptimizer,
-) -> anyhow::Result<(ModuleOptimizer, bool)> {
     let path = out.join(OPTIMIZER_FILE);
     if !path.is_file() {
-        return Ok((optim, false));
+        return Ok((optim, Restored::Weights));
     }
     let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let optim = optim
         .from_bytes(Bytes::from_bytes_vec(bytes))
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok((optim, true))
+    Ok((optim, Restored::Exact))
 }

@@ -229,18 +229,13 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
     };
     model = model.train();
     if resuming {
-        let mut exact = false;
         // The same weights again, now with the parameter ids the optimizer state is keyed by.
-        if crate::resume::load_weights(&args.out, &mut model)? {
-            (optim, exact) = crate::resume::load_optimizer(&args.out, optim)?;
-        }
+        let restored;
+        (optim, restored) = crate::resume::restore(&args.out, &mut model, optim)?;
         eprintln!(
             "resuming {} at step {step} ({})",
             args.out.display(),
-            match exact {
-                true => "weights and AdamW's moments",
-                false => "no optimizer state in the checkpoint: AdamW's moments restart",
-            }
+            restored.describe()
         );
     }
     let window = WindowConfig::default();
@@ -248,6 +243,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
     let first = step;
     // Codes chosen since the last progress line, per residual-VQ stage.
     let mut usage = CodebookUsage::new(&model.vq.codebook_sizes());
+    std::fs::create_dir_all(&args.out)?;
     let end = args.stop_at.unwrap_or(args.steps).min(args.steps);
     while step < end {
         let mut rng = Rng::derive(args.seed, "tokenizer-batch", step as u64);
@@ -340,7 +336,6 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         }
         if step % args.save_every == 0 || step == end {
             // Resume files first: train_state.json, written last, names a step they hold.
-            std::fs::create_dir_all(&args.out)?;
             crate::resume::save(&args.out, &model, &optim)?;
             save(
                 &model,

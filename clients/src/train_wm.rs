@@ -16,8 +16,6 @@ use burn::tensor::{Device, Tensor, TensorData};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
-
-use crate::resume;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
@@ -30,6 +28,8 @@ use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, WmConfig,
     WorldModel,
 };
+
+use crate::resume;
 
 #[derive(Args)]
 pub struct WmArgs {
@@ -424,10 +424,9 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 state.cond
             );
         }
-        let mut exact = false;
-        if resume::load_weights(&args.out, &mut model)? {
-            (optim, exact) = resume::load_optimizer(&args.out, optim)?;
-        } else {
+        let restored;
+        (optim, restored) = resume::restore(&args.out, &mut model, optim)?;
+        if restored == resume::Restored::Nothing {
             let legacy = args.out.join(LEGACY_RAW_FILE);
             model
                 .load_from(&mut SafetensorsStore::from_file(&legacy))
@@ -438,10 +437,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         eprintln!(
             "resuming {} at step {step} ({})",
             args.out.display(),
-            match exact {
-                true => "weights, EMA and AdamW's moments",
-                false => "no optimizer state in the checkpoint: AdamW's moments restart",
-            }
+            restored.describe()
         );
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);

@@ -267,7 +267,8 @@ struct Dual {
     px: Vec<f32>,
 }
 
-/// Levels at least this large run their row loops on all cores.
+/// Levels at least this large use all cores: the data step's rows in parallel, the two flow
+/// components' regularisation side by side.
 const PARALLEL_PIXELS: usize = 128 * 128;
 
 /// One projection step of the dual variable of `cur` (skimage's `reg_num_iter` loop body):
@@ -307,9 +308,8 @@ fn dual_step(dual: &mut Dual, cur: &mut [f32], base: &[f32], w: usize, h: usize,
             step(&mut py[w - 1], &mut px[w - 1], 0.0, 0.0);
         }
     };
-    let cur_ro: &[f32] = cur;
     for (y, (py, px)) in dual.py.chunks_mut(w).zip(dual.px.chunks_mut(w)).enumerate() {
-        update(y, py, px, cur_ro);
+        update(y, py, px, cur);
     }
     let (py, px) = (&dual.py, &dual.px);
     for (y, out) in cur.chunks_mut(w).enumerate() {
