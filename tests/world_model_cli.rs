@@ -170,6 +170,82 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(weights(&a), weights(&b), "resumed run differs");
     assert_ne!(weights(&a), weights(&c), "fresh moments changed nothing");
     assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
+    // A temporally compressed autoencoder (4 frames per latent), started from the per-frame one,
+    // and a world model on it: a chunk of 4 frames is one latent frame.
+    let ae4 = p("ae4");
+    let ae4_args = [
+        "train",
+        "autoencoder",
+        "--data",
+        &human,
+        "--out",
+        &ae4,
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+        "--temporal-factor",
+        "4",
+        "--init",
+        &ae_dir,
+    ];
+    assert_eq!(run(&ae4_args), ExitCode::SUCCESS);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("ae4/report.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["temporal_factor"], 4);
+    assert!(report["single_frame_psnr_db"].as_f64().unwrap().is_finite());
+    let wm4 = p("wm_raw4");
+    let wm4_args = [
+        &[
+            "train",
+            "wm",
+            "--data",
+            &human,
+            "--data",
+            &humanoid,
+            "--autoencoder",
+            &ae4,
+            "--cond",
+            "raw",
+            "--out",
+            &wm4,
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--hidden",
+            "32",
+            "--depth",
+            "1",
+            "--heads",
+            "2",
+            "--sampler-steps",
+            "1",
+            "--latent-cache",
+            &cache,
+        ][..],
+        &eval,
+    ]
+    .concat();
+    assert_eq!(run(&wm4_args), ExitCode::SUCCESS);
+    let evals = std::fs::read_to_string(dir.path().join("wm_raw4/eval.jsonl")).unwrap();
+    let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+    assert_eq!(row["frames"], 4, "{row}");
+    let model = WorldModel::load(Path::new(&wm4), &Device::flex()).unwrap();
+    assert_eq!(
+        (model.latent_frames(), model.info().frames_per_chunk),
+        (1, 4)
+    );
+    // A horizon the temporal factor does not divide is refused.
+    let wm_bad = p("wm_bad");
+    let bad: Vec<&str> = wm4_args
+        .iter()
+        .map(|&a| if a == wm4 { wm_bad.as_str() } else { a })
+        .chain(["--horizon", "6"])
+        .collect();
+    assert_eq!(run(&bad), ExitCode::FAILURE);
+    assert!(!dir.path().join("wm_bad/model.safetensors").exists());
     // WM-Action: an action-only tokenizer (no visual anchoring) conditions the third mode.
     let tok_a = p("tok_action");
     let action_only = [

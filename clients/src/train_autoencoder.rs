@@ -1,5 +1,8 @@
 //! `wmunit train autoencoder`: the world model's video autoencoder on the frames of LeRobot
 //! datasets, with held-out reconstruction PSNR/SSIM (the metrics crate) at every checkpoint.
+//! With `--temporal-factor T > 1` a batch is groups of `T` consecutive frames, plus a quarter as
+//! many lone frames (how a conditioning frame is coded); `--init` starts from another
+//! autoencoder's layers, e.g. a trained per-frame one.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -40,6 +43,13 @@ pub struct AutoencoderArgs {
     /// Latent channels (spatial factor 8 with the default three levels).
     #[arg(long, default_value_t = 8)]
     latent_channels: usize,
+    /// Frames per latent frame after the first (1: every frame coded alone; 4: Cosmos-like).
+    #[arg(long, default_value_t = 1)]
+    temporal_factor: usize,
+    /// Start from this autoencoder's weights (its channels; new temporal layers start as a mean
+    /// over the group and a copy to each frame).
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -48,42 +58,71 @@ pub struct AutoencoderArgs {
 #[derive(Debug, Serialize, Deserialize)]
 pub struct AutoencoderReport {
     pub step: usize,
+    /// Frames per latent frame after the first.
+    #[serde(default = "one")]
+    pub temporal_factor: usize,
     pub heldout_frames: usize,
+    /// Held-out frames coded in groups of `temporal_factor` (PSNR capped at 100 dB per frame).
     pub psnr_db: f64,
     pub ssim: f64,
+    /// With `temporal_factor > 1`: the groups' first frames coded alone (conditioning frames),
+    /// scored against each of their decoded copies.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub single_frame_psnr_db: Option<f64>,
     pub latent_std: f64,
 }
 
-/// `[N, 3, H, W]` in [-1, 1] from RGB8 frames.
+fn one() -> usize {
+    1
+}
+
+/// Held-out reconstruction of `frames`, consecutive groups of the model's temporal factor.
 fn evaluate(
     model: &Autoencoder,
     frames: &[&Frame],
     device: &Device,
     step: usize,
 ) -> anyhow::Result<AutoencoderReport> {
-    let mut psnr = 0.0;
-    let mut ssim = 0.0;
+    let g = model.temporal_factor();
+    let score = |a: &Frame, b: &Frame| -> anyhow::Result<(f64, f64)> {
+        Ok((
+            wmunit_metrics::psnr::psnr_frame(a, b).min(100.0),
+            wmunit_metrics::ssim::ssim_frame(a, b, SsimVariant::Gaussian)?,
+        ))
+    };
+    let (mut psnr, mut ssim, mut single) = (0.0, 0.0, 0.0);
     let mut sq = 0.0;
-    let mut count = 0.0;
-    for chunk in frames.chunks(16) {
-        let x = frames_to_tensor(chunk, device);
-        let z = model.encode_frames(x);
-        let zs = z.clone().square().mean().into_scalar::<f32>();
-        sq += f64::from(zs) * chunk.len() as f64;
-        count += chunk.len() as f64;
+    let mut latents = 0.0;
+    for chunk in frames.chunks(16 * g) {
+        let z = model.encode_groups(frames_to_tensor(chunk, device));
+        let [n, ..] = z.dims();
+        sq += f64::from(z.clone().square().mean().into_scalar::<f32>()) * n as f64;
+        latents += n as f64;
         let r = tensor_to_frames(model.decode_frames(z))?;
         for (a, b) in chunk.iter().zip(&r) {
-            psnr += wmunit_metrics::psnr::psnr_frame(a, b).min(100.0);
-            ssim += wmunit_metrics::ssim::ssim_frame(a, b, SsimVariant::Gaussian)?;
+            let (p, s) = score(a, b)?;
+            psnr += p;
+            ssim += s;
+        }
+        if g > 1 {
+            let firsts: Vec<&Frame> = chunk.iter().step_by(g).copied().collect();
+            let r = tensor_to_frames(
+                model.decode_frames(model.encode_frames(frames_to_tensor(&firsts, device))),
+            )?;
+            for (i, b) in r.iter().enumerate() {
+                single += score(firsts[i / g], b)?.0;
+            }
         }
     }
     let n = frames.len() as f64;
     Ok(AutoencoderReport {
         step,
+        temporal_factor: g,
         heldout_frames: frames.len(),
         psnr_db: psnr / n,
         ssim: ssim / n,
-        latent_std: (sq / count).sqrt(),
+        single_frame_psnr_db: (g > 1).then(|| single / n),
+        latent_std: (sq / latents).sqrt(),
     })
 }
 
@@ -111,10 +150,23 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
     let size = train[0].frames[0].dimensions();
     let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
-    let config = AutoencoderConfig {
+    let g = args.temporal_factor;
+    let mut config = AutoencoderConfig {
         latent_channels: args.latent_channels,
+        temporal_factor: g,
         ..AutoencoderConfig::default()
     };
+    if let Some(dir) = &args.init {
+        let source = Autoencoder::load(dir, &plain)?;
+        config.channels = source.config.channels;
+        config.latent_channels = source.config.latent_channels;
+    }
+    config
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--temporal-factor/--latent-channels: {e}"))?;
+    if train.iter().all(|e| e.len() < g) {
+        bail!("no training episode has {g} frames (--temporal-factor)");
+    }
     if !(size.0 as usize).is_multiple_of(config.spatial_factor())
         || !(size.1 as usize).is_multiple_of(config.spatial_factor())
     {
@@ -125,26 +177,57 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             config.spatial_factor()
         );
     }
-    let mut model = config.init(&device).train();
+    let mut model = match &args.init {
+        Some(dir) => {
+            eprintln!("starting from {}", dir.display());
+            Autoencoder::load_trunk(dir, &config, &device)?
+        }
+        None => config.init(&device),
+    }
+    .train();
     let mut optim = AdamWConfig::new()
         .with_weight_decay(1e-5)
         .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
         .init();
-    let eval_frames: Vec<&Frame> = heldout
-        .iter()
-        .flat_map(|e| e.frames.iter().step_by(4))
-        .take(256)
-        .collect();
+    // 256 held-out frames: every 4th frame, or for `T > 1` every other group of `T`.
+    let eval_frames: Vec<&Frame> = if g == 1 {
+        heldout
+            .iter()
+            .flat_map(|e| e.frames.iter().step_by(4))
+            .take(256)
+            .collect()
+    } else {
+        heldout
+            .iter()
+            .flat_map(|e| e.frames.chunks_exact(g).step_by(2).flatten())
+            .take(256 / g * g)
+            .collect()
+    };
+    if eval_frames.is_empty() {
+        bail!("the held-out episodes have no group of {g} frames");
+    }
     let started = Instant::now();
     for step in 1..=args.steps {
         let mut rng = Rng::derive(args.seed, "autoencoder-batch", step as u64);
-        let frames: Vec<&Frame> = (0..args.batch)
-            .map(|_| {
-                let ep = &train[rng.below(train.len())];
-                &ep.frames[rng.below(ep.len())]
-            })
-            .collect();
-        let loss = model.reconstruction_loss(frames_to_tensor(&frames, &device));
+        // `batch` groups of `g` consecutive frames (for g = 1, `batch` random frames).
+        let mut frames: Vec<&Frame> = Vec::with_capacity(args.batch * g);
+        while frames.len() < args.batch * g {
+            let ep = &train[rng.below(train.len())];
+            if ep.len() >= g {
+                let start = rng.below(ep.len() + 1 - g);
+                frames.extend(&ep.frames[start..start + g]);
+            }
+        }
+        let mut loss = model.reconstruction_loss(frames_to_tensor(&frames, &device));
+        if g > 1 {
+            let lone: Vec<&Frame> = frames
+                .iter()
+                .step_by(g)
+                .take(args.batch.div_ceil(4))
+                .copied()
+                .collect();
+            loss = loss + model.single_frame_loss(frames_to_tensor(&lone, &device));
+        }
         let value = loss.clone().into_scalar::<f32>();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let lr =
@@ -165,8 +248,14 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
                 valid.config.latent_scale = 1.0 / report.latent_std.max(1e-6);
             }
             eprintln!(
-                "  held-out reconstruction: PSNR {:.2} dB, SSIM {:.4} over {} frames",
-                report.psnr_db, report.ssim, report.heldout_frames
+                "  held-out reconstruction: PSNR {:.2} dB, SSIM {:.4} over {} frames{}",
+                report.psnr_db,
+                report.ssim,
+                report.heldout_frames,
+                report
+                    .single_frame_psnr_db
+                    .map(|p| format!(" (groups of {g}; a lone frame: PSNR {p:.2} dB)"))
+                    .unwrap_or_default()
             );
             valid.save(&args.out)?;
             crate::write_atomic(

@@ -119,8 +119,27 @@ struct TrainState {
 pub struct Source {
     norm: Normalizer,
     episodes: Vec<LoadedEpisode>,
-    /// Per episode, per frame: `[C·h·w]`.
+    /// Per episode, per frame: `[C·h·w]` of the frame coded alone.
     latents: Vec<Vec<Vec<f32>>>,
+    /// With a temporal factor `T > 1`, per episode, per frame `f`: the latent of frames
+    /// `f .. f + T` as one group (`len − T + 1` of them); empty for `T = 1`.
+    groups: Vec<Vec<Vec<f32>>>,
+}
+
+impl Source {
+    /// The latents of the chunk starting at frame `t`: frame `t` alone, then the chunk's
+    /// `horizon / T` groups.
+    fn chunk_latents(&self, e: usize, t: usize, horizon: usize, g: usize, out: &mut Vec<f32>) {
+        out.extend_from_slice(&self.latents[e][t]);
+        for j in 0..horizon / g {
+            let f = t + 1 + j * g;
+            out.extend_from_slice(if g == 1 {
+                &self.latents[e][f]
+            } else {
+                &self.groups[e][f]
+            });
+        }
+    }
 }
 
 fn normalizer_for(
@@ -153,15 +172,17 @@ fn file_hash(path: &Path) -> anyhow::Result<u64> {
     }))
 }
 
-/// Reads cached latents `[frames, C·h·w]` per episode, if the cache matches the episodes.
-fn read_cache(path: &Path, episodes: &[LoadedEpisode]) -> Option<Vec<Vec<Vec<f32>>>> {
+/// Cached latents per episode: `e{i}` `[frames, C·h·w]` (frames alone) and, for a temporal
+/// factor `T > 1`, `g{i}` `[frames − T + 1, C·h·w]` (groups); `None` unless the cache matches.
+type CachedLatents = (Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>);
+
+fn read_cache(path: &Path, episodes: &[LoadedEpisode], g: usize) -> Option<CachedLatents> {
     let bytes = std::fs::read(path).ok()?;
     let st = safetensors::SafeTensors::deserialize(&bytes).ok()?;
-    let mut out = Vec::with_capacity(episodes.len());
-    for (i, ep) in episodes.iter().enumerate() {
-        let t = st.tensor(&format!("e{i}")).ok()?;
+    let rows = |name: String, want: usize| -> Option<Vec<Vec<f32>>> {
+        let t = st.tensor(&name).ok()?;
         let shape = t.shape();
-        if shape.len() != 2 || shape[0] != ep.frames.len() {
+        if shape.len() != 2 || shape[0] != want {
             return None;
         }
         let v: Vec<f32> = t
@@ -169,23 +190,41 @@ fn read_cache(path: &Path, episodes: &[LoadedEpisode]) -> Option<Vec<Vec<Vec<f32
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
-        out.push(v.chunks_exact(shape[1]).map(<[f32]>::to_vec).collect());
+        Some(v.chunks_exact(shape[1]).map(<[f32]>::to_vec).collect())
+    };
+    let mut singles = Vec::with_capacity(episodes.len());
+    let mut groups = Vec::new();
+    for (i, ep) in episodes.iter().enumerate() {
+        singles.push(rows(format!("e{i}"), ep.frames.len())?);
+        if g > 1 {
+            groups.push(rows(
+                format!("g{i}"),
+                (ep.frames.len() + 1).saturating_sub(g),
+            )?);
+        }
     }
-    Some(out)
+    Some((singles, groups))
 }
 
-fn write_cache(path: &Path, latents: &[Vec<Vec<f32>>]) -> anyhow::Result<()> {
-    let data: Vec<(String, Vec<u8>, Vec<usize>)> = latents
+fn write_cache(
+    path: &Path,
+    latents: &[Vec<Vec<f32>>],
+    groups: &[Vec<Vec<f32>>],
+) -> anyhow::Result<()> {
+    let named = latents
         .iter()
         .enumerate()
-        .map(|(i, frames)| {
+        .map(|(i, f)| (format!("e{i}"), f))
+        .chain(groups.iter().enumerate().map(|(i, f)| (format!("g{i}"), f)));
+    let data: Vec<(String, Vec<u8>, Vec<usize>)> = named
+        .map(|(name, frames)| {
             let per = frames.first().map_or(0, Vec::len);
             let bytes = frames
                 .iter()
                 .flatten()
                 .flat_map(|x| x.to_le_bytes())
                 .collect();
-            (format!("e{i}"), bytes, vec![frames.len(), per])
+            (name, bytes, vec![frames.len(), per])
         })
         .collect();
     let views = data
@@ -226,7 +265,11 @@ fn load_sources(
                 .fold(ae, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
             dir.join(format!("latents-{tag:016x}.safetensors"))
         });
-        if let Some(latents) = cache_file.as_deref().and_then(|f| read_cache(f, &episodes)) {
+        let g = autoencoder.temporal_factor();
+        if let Some((latents, groups)) = cache_file
+            .as_deref()
+            .and_then(|f| read_cache(f, &episodes, g))
+        {
             eprintln!(
                 "{}: {} episodes, latents from the cache",
                 path.display(),
@@ -236,10 +279,20 @@ fn load_sources(
                 norm,
                 episodes,
                 latents,
+                groups,
             });
             continue;
         }
+        let to_rows = |z: Tensor<4>, n: usize| -> anyhow::Result<Vec<Vec<f32>>> {
+            let v = z
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let per = v.len() / n.max(1);
+            Ok(v.chunks_exact(per).map(<[f32]>::to_vec).collect())
+        };
         let mut latents = Vec::with_capacity(episodes.len());
+        let mut groups = Vec::new();
         for ep in &episodes {
             if let (Some(want), Some(f)) = (size, ep.frames.first())
                 && f.dimensions() != want
@@ -254,17 +307,24 @@ fn load_sources(
             for chunk in ep.frames.chunks(32) {
                 let refs: Vec<_> = chunk.iter().collect();
                 let z = autoencoder.encode_frames(frames_to_tensor(&refs, device));
-                let v = z
-                    .into_data()
-                    .try_into_vec_as::<f32>()
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let per = v.len() / chunk.len();
-                per_frame.extend(v.chunks_exact(per).map(<[f32]>::to_vec));
+                per_frame.extend(to_rows(z, chunk.len())?);
             }
             latents.push(per_frame);
+            if g > 1 {
+                // Every window of `g` frames, 32 windows per forward pass.
+                let windows = (ep.frames.len() + 1).saturating_sub(g);
+                let mut per_window = Vec::with_capacity(windows);
+                for start in (0..windows).step_by(32) {
+                    let n = 32.min(windows - start);
+                    let refs: Vec<_> = ep.frames[start..start + n + g - 1].iter().collect();
+                    let z = autoencoder.encode_windows(frames_to_tensor(&refs, device));
+                    per_window.extend(to_rows(z, n)?);
+                }
+                groups.push(per_window);
+            }
         }
         if let Some(f) = &cache_file {
-            write_cache(f, &latents)?;
+            write_cache(f, &latents, &groups)?;
         }
         eprintln!(
             "{}: {} ({}), {} episodes encoded in {:.0} s",
@@ -278,6 +338,7 @@ fn load_sources(
             norm,
             episodes,
             latents,
+            groups,
         });
     }
     Ok(out)
@@ -338,8 +399,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let config = match &args.init {
         Some(dir) => WorldModel::load(dir, &plain)?.config,
         None => {
-            let (context_dim, frame_cond_dim) =
-                cond.dit_widths(tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim));
+            let (context_dim, frame_cond_dim) = cond.dit_widths(
+                tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim),
+                autoencoder.temporal_factor(),
+            );
             WmConfig {
                 cond,
                 dit: DitConfig {
@@ -475,6 +538,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     };
     let per = c * lh * lw;
     let hz = config.horizon;
+    let g = autoencoder.temporal_factor();
+    let lat = hz / g;
     let started = Instant::now();
     let first_step = step;
     let mut loss_sum = 0.0;
@@ -483,8 +548,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     while step < end {
         let mut rng = Rng::derive(args.seed, "wm-batch", step as u64);
         let b = args.batch;
-        let mut latents = Vec::with_capacity(b * (hz + 1) * per);
-        let mut chunks = ChunkBatch::new(hz);
+        let mut latents = Vec::with_capacity(b * (lat + 1) * per);
+        let mut chunks = ChunkBatch::new(hz, g);
         for i in 0..b {
             let s = &sources[(step * b + i) % sources.len()];
             let e = rng.below(s.episodes.len());
@@ -493,9 +558,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 continue;
             }
             let t = rng.below(ep.len() - hz);
-            for f in t..=t + hz {
-                latents.extend_from_slice(&s.latents[e][f]);
-            }
+            s.chunk_latents(e, t, hz, g, &mut latents);
             let (actions, _) = ep.actions(&s.norm, t, hz)?;
             chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
         }
@@ -505,13 +568,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         let keep: Vec<bool> = (0..n).map(|_| !rng.chance(config.cond_dropout)).collect();
         let tau = config.train_times.sample_batch(&mut rng, n);
-        let noise: Vec<f32> = (0..n * hz * per).map(|_| rng.normal() as f32).collect();
+        let noise: Vec<f32> = (0..n * lat * per).map(|_| rng.normal() as f32).collect();
         let cond_in = config
             .cond
             .condition(tokenizer.as_ref(), &chunks, &keep, &device)?;
         let latents =
-            Tensor::<5>::from_data(TensorData::new(latents, [n, hz + 1, c, lh, lw]), &device);
-        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, hz, c, lh, lw]), &device);
+            Tensor::<5>::from_data(TensorData::new(latents, [n, lat + 1, c, lh, lw]), &device);
+        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), &device);
         let loss = flow_matching_loss(&model, latents, &cond_in, &tau, noise);
         loss_sum += f64::from(loss.clone().into_scalar::<f32>());
         loss_n += 1;

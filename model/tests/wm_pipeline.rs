@@ -4,7 +4,7 @@
 //! every bad request is refused with the field named.
 
 use burn::tensor::Device;
-use wmunit_model::wm::tiny::{tiny_config, tiny_model, write_tiny_checkpoint};
+use wmunit_model::wm::tiny::{tiny_config, tiny_model, tiny_model_with, write_tiny_checkpoint};
 use wmunit_model::wm::{CondMode, RolloutSpec, WmError, WorldModel};
 use wmunit_video::Frame;
 
@@ -201,4 +201,54 @@ fn encode_actions_and_mismatched_checkpoints() {
     std::fs::write(&path, text).unwrap();
     let e = WorldModel::load(dir.path(), &device).err().unwrap();
     assert!(matches!(e, WmError::Checkpoint(_)), "{e}");
+}
+
+#[test]
+fn temporally_compressed_autoencoders_generate_whole_chunks() {
+    let device = Device::flex();
+    for (cond, t) in [(CondMode::Unit, 4), (CondMode::Raw, 4), (CondMode::Raw, 2)] {
+        let wm = tiny_model_with(cond, t, &device).unwrap();
+        assert_eq!(wm.latent_frames(), 4 / t);
+        // A chunk is still `horizon` frames, streamed in order, and batching changes nothing.
+        let mut order = Vec::new();
+        let alone = wm
+            .rollout(vec![spec(&wm, "tabletop_human", 2, 3)], |r, c, f| {
+                order.push((r, c, f.len()))
+            })
+            .unwrap();
+        assert_eq!(order, vec![(0, 0, 4), (0, 1, 4)], "{cond}, T = {t}");
+        let both = wm
+            .rollout(
+                vec![
+                    spec(&wm, "tabletop_humanoid", 1, 8),
+                    spec(&wm, "tabletop_human", 2, 3),
+                ],
+                |_, _, _| {},
+            )
+            .unwrap();
+        assert_eq!(both[0].len(), 4);
+        let diff = alone[0]
+            .iter()
+            .zip(&both[1])
+            .flat_map(|(a, b)| {
+                a.as_raw()
+                    .iter()
+                    .zip(b.as_raw())
+                    .map(|(x, y)| x.abs_diff(*y))
+            })
+            .max()
+            .unwrap();
+        assert!(
+            diff <= 1,
+            "{cond}, T = {t}: batching changed frames by {diff}"
+        );
+        // The actions reach the frames through the grouped condition.
+        let mut moved = spec(&wm, "tabletop_human", 2, 3);
+        moved.actions.iter_mut().for_each(|a| *a = -*a + 0.5);
+        let other = wm.rollout(vec![moved], |_, _, _| {}).unwrap();
+        assert_ne!(alone[0], other[0], "{cond}, T = {t}: actions ignored");
+    }
+    // A horizon that the temporal factor does not divide is refused when the model is built.
+    let e = tiny_model_with(CondMode::Unit, 3, &device).err().unwrap();
+    assert!(e.to_string().contains("temporal factor 3"), "{e}");
 }

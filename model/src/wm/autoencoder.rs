@@ -1,19 +1,26 @@
-//! The video autoencoder: frames to a latent grid and back. Each frame is coded on its own
-//! (temporal factor 1), so it is causal in time and one conditioning frame encodes alone.
-//! Spatial factor `2^levels` (8× with the default three levels).
+//! The video autoencoder: frames to a latent grid and back, causal in time. Spatial factor
+//! `2^levels` (8× with the default three levels); temporal factor `T` (`temporal_factor`, 1 by
+//! default): a video of `1 + k·T` frames becomes `1 + k` latent frames, as in Cosmos' and Wan's
+//! causal video VAEs — the first (conditioning) frame alone, then one latent per group of `T`
+//! frames, which depends on that group only.
 //!
-//! Encoder: `conv_in → [res → down]×L → res → norm·SiLU → conv_out`; the decoder mirrors it with
-//! nearest-neighbour upsampling. Frames are in [-1, 1]; latents are scaled by `latent_scale`
-//! (their std on the training data) so the diffusion model sees unit-variance latents.
+//! Encoder: `conv_in → [res → down]×L → res` per frame; for `T > 1` the group's `T` feature maps,
+//! stacked on channels, go through `time_down` (a lone frame is its group repeated `T` times, the
+//! causal replicate padding of those VAEs); then `norm·SiLU → conv_out`. The decoder mirrors it:
+//! `conv_in`, `time_up` into `T` per-frame maps, then `res → [up → res]×L → norm·SiLU → conv_out`
+//! per frame. `time_down` starts as the mean over the group and `time_up` as a copy to every
+//! frame, so a `T > 1` model initialised from a per-frame one (`Autoencoder::load_trunk`) starts
+//! where that model is. Frames are in [-1, 1]; latents are scaled by `latent_scale` (their std on
+//! the training data) so the diffusion model sees unit-variance latents.
 
 use std::path::Path;
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::activation::silu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,10 +31,17 @@ pub struct AutoencoderConfig {
     /// Multiplies encoder outputs (and divides decoder inputs); set from data after training.
     #[serde(default = "one")]
     pub latent_scale: f64,
+    /// Frames per latent frame after the first (1: every frame coded on its own).
+    #[serde(default = "one_frame")]
+    pub temporal_factor: usize,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+fn one_frame() -> usize {
+    1
 }
 
 impl Default for AutoencoderConfig {
@@ -36,13 +50,33 @@ impl Default for AutoencoderConfig {
             channels: vec![32, 64, 128],
             latent_channels: 8,
             latent_scale: 1.0,
+            temporal_factor: 1,
         }
     }
 }
 
+/// Largest accepted temporal factor.
+pub const MAX_TEMPORAL_FACTOR: usize = 16;
+
 impl AutoencoderConfig {
     pub fn spatial_factor(&self) -> usize {
         1 << self.channels.len()
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.channels.is_empty() || self.channels.contains(&0) || self.latent_channels == 0 {
+            return Err(format!(
+                "channels {:?} and latent_channels {} must be non-empty and positive",
+                self.channels, self.latent_channels
+            ));
+        }
+        if !(1..=MAX_TEMPORAL_FACTOR).contains(&self.temporal_factor) {
+            return Err(format!(
+                "temporal_factor must be 1 to {MAX_TEMPORAL_FACTOR}, got {}",
+                self.temporal_factor
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -94,6 +128,8 @@ pub struct Encoder {
     pub blocks: Vec<ResBlock>,
     pub downs: Vec<Conv2d>,
     pub mid: ResBlock,
+    /// `T·C → C` over a group's stacked feature maps (`T > 1` only).
+    pub time_down: Option<Conv2d>,
     pub norm_out: GroupNorm,
     pub conv_out: Conv2d,
 }
@@ -101,6 +137,8 @@ pub struct Encoder {
 #[derive(Module, Debug)]
 pub struct Decoder {
     pub conv_in: Conv2d,
+    /// `C → T·C`: one feature map per frame of the group (`T > 1` only).
+    pub time_up: Option<Conv2d>,
     pub mid: ResBlock,
     pub ups: Vec<Conv2d>,
     pub blocks: Vec<ResBlock>,
@@ -124,8 +162,32 @@ fn upsample2(x: Tensor<4>) -> Tensor<4> {
         .reshape([b, c, 2 * h, 2 * w])
 }
 
+/// A 3×3 convolution between `T` stacked maps of `c` channels and one (`down`) or back: only the
+/// centre tap is set, to the mean over the group (`down`) or a copy to each frame (up).
+fn time_conv(c: usize, t: usize, down: bool, device: &Device) -> Conv2d {
+    let (i, o) = if down { (t * c, c) } else { (c, t * c) };
+    let mut conv = conv3(i, o, 1, device);
+    let mut w = vec![0.0f32; o * i * 9];
+    for f in 0..t {
+        for ch in 0..c {
+            let (oc, ic, v) = if down {
+                (ch, f * c + ch, 1.0 / t as f32)
+            } else {
+                (f * c + ch, ch, 1.0)
+            };
+            w[(oc * i + ic) * 9 + 4] = v;
+        }
+    }
+    conv.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, [o, i, 3, 3]), device));
+    conv.bias = conv
+        .bias
+        .map(|_| Param::from_tensor(Tensor::zeros([o], device)));
+    conv
+}
+
 impl AutoencoderConfig {
     pub fn init(&self, device: &Device) -> Autoencoder {
+        let t = self.temporal_factor;
         let ch = &self.channels;
         let last = *ch.last().unwrap_or(&32);
         let first = *ch.first().unwrap_or(&32);
@@ -142,6 +204,7 @@ impl AutoencoderConfig {
             blocks,
             downs,
             mid: ResBlock::new(last, last, device),
+            time_down: (t > 1).then(|| time_conv(last, t, true, device)),
             norm_out: norm(last, device),
             conv_out: conv3(last, self.latent_channels, 1, device),
         };
@@ -155,6 +218,7 @@ impl AutoencoderConfig {
         }
         let decoder = Decoder {
             conv_in: conv3(self.latent_channels, last, 1, device),
+            time_up: (t > 1).then(|| time_conv(last, t, false, device)),
             mid: ResBlock::new(last, last, device),
             ups,
             blocks: dblocks,
@@ -170,48 +234,139 @@ impl AutoencoderConfig {
 }
 
 impl Autoencoder {
-    /// Frames `[N, 3, H, W]` in [-1, 1] → scaled latents `[N, C, H/f, W/f]`.
-    pub fn encode_frames(&self, x: Tensor<4>) -> Tensor<4> {
+    /// Frames per latent frame after the first.
+    pub fn temporal_factor(&self) -> usize {
+        self.config.temporal_factor
+    }
+
+    /// The per-frame encoder trunk: `[N, 3, H, W]` → `[N, C, h, w]` features.
+    fn encode_trunk(&self, x: Tensor<4>) -> Tensor<4> {
         let e = &self.encoder;
         let mut h = e.conv_in.forward(x);
         for (block, down) in e.blocks.iter().zip(&e.downs) {
             h = down.forward(block.forward(h));
         }
-        let h = e.mid.forward(h);
+        e.mid.forward(h)
+    }
+
+    /// Features `[N, C, h, w]` (one map per latent) → scaled latents.
+    fn encode_head(&self, h: Tensor<4>) -> Tensor<4> {
+        let e = &self.encoder;
         e.conv_out.forward(silu(e.norm_out.forward(h))) * self.config.latent_scale
     }
 
-    /// Scaled latents `[N, C, h, w]` → frames `[N, 3, h·f, w·f]` (about [-1, 1]).
+    /// Single frames `[N, 3, H, W]` in [-1, 1] → scaled latents `[N, C, H/f, W/f]`, each frame
+    /// alone (how a conditioning frame is encoded).
+    pub fn encode_frames(&self, x: Tensor<4>) -> Tensor<4> {
+        let h = self.encode_trunk(x);
+        let t = self.temporal_factor();
+        let h = match &self.encoder.time_down {
+            Some(down) => down.forward(Tensor::cat(vec![h; t], 1)),
+            None => h,
+        };
+        self.encode_head(h)
+    }
+
+    /// Groups of `T` consecutive frames `[N·T, 3, H, W]` (frame-major within a group) → one
+    /// latent per group `[N, C, H/f, W/f]`.
+    pub fn encode_groups(&self, x: Tensor<4>) -> Tensor<4> {
+        let t = self.temporal_factor();
+        let [n, ..] = x.dims();
+        debug_assert!(n.is_multiple_of(t));
+        let h = self.encode_trunk(x);
+        let h = match &self.encoder.time_down {
+            Some(down) => {
+                let [_, c, lh, lw] = h.dims();
+                down.forward(h.reshape([n / t, t * c, lh, lw]))
+            }
+            None => h,
+        };
+        self.encode_head(h)
+    }
+
+    /// The latent of every group of `T` consecutive frames of `x [L, 3, H, W]` (`L ≥ T`):
+    /// `[L − T + 1, C, h, w]`, row `i` coding frames `i .. i + T`. The trunk runs once per frame.
+    pub fn encode_windows(&self, x: Tensor<4>) -> Tensor<4> {
+        let t = self.temporal_factor();
+        let [l, ..] = x.dims();
+        assert!(l >= t, "{l} frames, groups of {t}");
+        let h = self.encode_trunk(x);
+        let h = match &self.encoder.time_down {
+            Some(down) => {
+                let windows = l - t + 1;
+                let stacked = (0..t).map(|j| h.clone().narrow(0, j, windows)).collect();
+                down.forward(Tensor::cat(stacked, 1))
+            }
+            None => h,
+        };
+        self.encode_head(h)
+    }
+
+    /// Scaled latents `[N, C, h, w]` → `T` frames each, `[N·T, 3, h·f, w·f]` (about [-1, 1]).
     pub fn decode_frames(&self, z: Tensor<4>) -> Tensor<4> {
         let d = &self.decoder;
-        let mut h = d
-            .mid
-            .forward(d.conv_in.forward(z / self.config.latent_scale));
+        let mut h = d.conv_in.forward(z / self.config.latent_scale);
+        if let Some(up) = &d.time_up {
+            let t = self.temporal_factor();
+            let [n, _, lh, lw] = h.dims();
+            let c = h.dims()[1];
+            h = up.forward(h).reshape([n * t, c, lh, lw]);
+        }
+        let mut h = d.mid.forward(h);
         for (up, block) in d.ups.iter().zip(&d.blocks) {
             h = block.forward(up.forward(upsample2(h)));
         }
         d.conv_out.forward(silu(d.norm_out.forward(h)))
     }
 
-    /// Video `[B, T, 3, H, W]` → `[B, T, C, h, w]`, frame by frame (causal).
+    /// Video `[B, 1 + k·T, 3, H, W]` → `[B, 1 + k, C, h, w]`: the first frame alone, then one
+    /// latent per group of `T` frames (causal: no latent depends on a later frame).
     pub fn encode(&self, video: Tensor<5>) -> Tensor<5> {
-        let [b, t, c, h, w] = video.dims();
-        let z = self.encode_frames(video.reshape([b * t, c, h, w]));
-        let [_, zc, zh, zw] = z.dims();
-        z.reshape([b, t, zc, zh, zw])
+        let [b, frames, c, h, w] = video.dims();
+        let t = self.temporal_factor();
+        assert!(
+            frames >= 1 && (frames - 1).is_multiple_of(t),
+            "a video of 1 + k·{t} frames, got {frames}"
+        );
+        let k = (frames - 1) / t;
+        let first = self.encode_frames(video.clone().narrow(1, 0, 1).reshape([b, c, h, w]));
+        let [_, zc, zh, zw] = first.dims();
+        let first = first.reshape([b, 1, zc, zh, zw]);
+        if k == 0 {
+            return first;
+        }
+        let rest = self
+            .encode_groups(video.narrow(1, 1, k * t).reshape([b * k * t, c, h, w]))
+            .reshape([b, k, zc, zh, zw]);
+        Tensor::cat(vec![first, rest], 1)
     }
 
+    /// Latents `[B, L, C, h, w]` of groups → frames `[B, L·T, 3, H, W]`.
     pub fn decode(&self, latents: Tensor<5>) -> Tensor<5> {
-        let [b, t, c, h, w] = latents.dims();
-        let x = self.decode_frames(latents.reshape([b * t, c, h, w]));
-        let [_, xc, xh, xw] = x.dims();
-        x.reshape([b, t, xc, xh, xw])
+        let [b, l, c, h, w] = latents.dims();
+        let x = self.decode_frames(latents.reshape([b * l, c, h, w]));
+        let [n, xc, xh, xw] = x.dims();
+        x.reshape([b, n / b, xc, xh, xw])
     }
 
-    /// `L1 + MSE` of the reconstruction of frames `[N, 3, H, W]`.
+    /// `L1 + MSE` of the reconstruction of frames `x [N·T, 3, H, W]` coded as groups of `T`.
     pub fn reconstruction_loss(&self, x: Tensor<4>) -> Tensor<1> {
-        let r = self.decode_frames(self.encode_frames(x.clone()));
+        let r = self.decode_frames(self.encode_groups(x.clone()));
         let d = r - x;
+        d.clone().abs().mean() + d.square().mean()
+    }
+
+    /// The same for single frames `[N, 3, H, W]`, each coded alone (a conditioning frame) and
+    /// compared with every one of the `T` frames decoded from it.
+    pub fn single_frame_loss(&self, x: Tensor<4>) -> Tensor<1> {
+        let t = self.temporal_factor();
+        let [n, c, h, w] = x.dims();
+        let r = self.decode_frames(self.encode_frames(x.clone()));
+        let target = x
+            .reshape([n, 1, c, h, w])
+            .expand([n, t, c, h, w])
+            .reshape([n * t, c, h, w]);
+        let d = r - target;
         d.clone().abs().mean() + d.square().mean()
     }
 }
@@ -249,6 +404,9 @@ impl Autoencoder {
             .map_err(|e| err(format!("config.json: {e}")))?;
         let config: AutoencoderConfig =
             serde_json::from_str(&text).map_err(|e| err(format!("config.json: {e}")))?;
+        config
+            .validate()
+            .map_err(|e| err(format!("config.json: {e}")))?;
         let mut model = config.init(device);
         let result = model
             .load_from(&mut SafetensorsStore::from_file(
@@ -259,6 +417,55 @@ impl Autoencoder {
             return Err(err(format!(
                 "weights do not fit: {} missing, {} errors",
                 result.missing.len(),
+                result.errors.len()
+            )));
+        }
+        Ok(model)
+    }
+
+    /// A new model of `config` whose shared layers (everything but `time_down`/`time_up`) come
+    /// from the checkpoint in `dir`, e.g. a `T > 1` autoencoder started from a per-frame one. The
+    /// checkpoint's channels must equal `config`'s.
+    pub fn load_trunk(
+        dir: &Path,
+        config: &AutoencoderConfig,
+        device: &Device,
+    ) -> Result<Autoencoder, CheckpointError> {
+        let err = |m: String| CheckpointError {
+            path: dir.to_path_buf(),
+            message: m,
+        };
+        config.validate().map_err(err)?;
+        let source = Autoencoder::load(dir, device)?;
+        if (&source.config.channels, source.config.latent_channels)
+            != (&config.channels, config.latent_channels)
+        {
+            return Err(err(format!(
+                "channels {:?} with {} latent channels, the new model has {:?} with {}",
+                source.config.channels,
+                source.config.latent_channels,
+                config.channels,
+                config.latent_channels
+            )));
+        }
+        let mut model = config.init(device);
+        let result = model
+            .load_from(
+                &mut SafetensorsStore::from_file(dir.join("model.safetensors")).allow_partial(true),
+            )
+            .map_err(|e| err(e.to_string()))?;
+        let foreign = result
+            .missing
+            .iter()
+            .map(|(path, _)| path)
+            .chain(&result.unused)
+            .find(|p| !p.contains("time_down") && !p.contains("time_up"));
+        if let Some(p) = foreign {
+            return Err(err(format!("weights do not fit: {p}")));
+        }
+        if !result.errors.is_empty() {
+            return Err(err(format!(
+                "weights do not fit: {} errors (a different temporal layer?)",
                 result.errors.len()
             )));
         }
@@ -277,6 +484,7 @@ mod tests {
             channels: vec![8, 8, 16],
             latent_channels: 4,
             latent_scale: 1.0,
+            temporal_factor: 1,
         }
         .init(&device);
         let video = Tensor::<5>::random(
@@ -298,6 +506,84 @@ mod tests {
         let a = ae.encode(alone_input(&device));
         let b = back.encode(alone_input(&device));
         assert_eq!(a.into_data(), b.into_data());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn small(temporal_factor: usize) -> AutoencoderConfig {
+        AutoencoderConfig {
+            channels: vec![8, 8, 16],
+            latent_channels: 4,
+            latent_scale: 1.0,
+            temporal_factor,
+        }
+    }
+
+    fn max_abs(a: Tensor<5>, b: Tensor<5>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn temporal_groups_are_causal_and_start_from_a_per_frame_model() {
+        let device = Device::flex();
+        let per_frame = small(1).init(&device);
+        let dir = std::env::temp_dir().join(format!("wmunit-ae-t4-{}", std::process::id()));
+        per_frame.save(&dir).unwrap();
+        let ae = Autoencoder::load_trunk(&dir, &small(4), &device).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        let video = Tensor::<5>::random(
+            [2, 9, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        // 1 + 2·4 frames → 1 + 2 latents; each latent decodes to 4 frames.
+        let z = ae.encode(video.clone());
+        assert_eq!(z.dims(), [2, 3, 4, 4, 4]);
+        assert_eq!(
+            ae.decode(z.clone().narrow(1, 1, 2)).dims(),
+            [2, 8, 3, 32, 32]
+        );
+        // Causal: changing the second group changes neither the first frame's latent nor the
+        // first group's, and does change its own.
+        let changed = Tensor::cat(
+            vec![
+                video.clone().narrow(1, 0, 5),
+                video.clone().narrow(1, 5, 4) * 0.5,
+            ],
+            1,
+        );
+        let z2 = ae.encode(changed);
+        assert!(max_abs(z.clone().narrow(1, 0, 2), z2.clone().narrow(1, 0, 2)) < 1e-5);
+        assert!(max_abs(z.clone().narrow(1, 2, 1), z2.narrow(1, 2, 1)) > 1e-3);
+        // Every window of 4 frames at once: windows 1 and 5 are the two groups above.
+        let frames = video.clone().narrow(0, 0, 1).reshape([9, 3, 32, 32]);
+        let windows = ae.encode_windows(frames);
+        assert_eq!(windows.dims(), [6, 4, 4, 4]);
+        let [_, _, c, h, w] = z.dims();
+        for (window, group) in [(1, 1), (5, 2)] {
+            let a = windows
+                .clone()
+                .narrow(0, window, 1)
+                .reshape([1, 1, c, h, w]);
+            let b = z.clone().narrow(0, 0, 1).narrow(1, group, 1);
+            assert!(max_abs(a, b) < 1e-5);
+        }
+        // Initialised from the per-frame model: a lone frame gets that model's latent, a group
+        // the mean of its frames' features (before the output head), and decoding copies the
+        // per-frame model's decoded frame to all 4.
+        let first = video.clone().narrow(1, 0, 1);
+        assert!(max_abs(ae.encode(first.clone()), per_frame.encode(first.clone())) < 1e-5);
+        let lone = per_frame.encode(first);
+        let four = ae.decode(lone.clone());
+        let once = per_frame.decode(lone);
+        for f in 0..4 {
+            assert!(max_abs(four.clone().narrow(1, f, 1), once.clone()) < 1e-5);
+        }
+        // A checkpoint with other channels is refused, naming the mismatch.
+        per_frame.save(&dir).unwrap();
+        let mut other = small(4);
+        other.channels = vec![8, 16, 16];
+        let e = Autoencoder::load_trunk(&dir, &other, &device).unwrap_err();
+        assert!(e.to_string().contains("channels"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -2,8 +2,9 @@
 //!
 //! - `unit`: UniT's action-branch `before_quant` features `[Q, D]`, attended to by cross-attention
 //!   (WM-UniT);
-//! - `raw`: the padded action of each frame with the chunk's state, through an MLP added to the
-//!   frame's time embedding (Cosmos' action conditioning; the paper's Raw Action baseline);
+//! - `raw`: the padded actions of each latent frame (`T` of them with a temporal factor `T`) with
+//!   the chunk's state, through an MLP added to the frame's time embedding (Cosmos' action
+//!   conditioning; the paper's Raw Action baseline);
 //! - `action-tokenizer`: like `unit`, from a tokenizer trained without visual anchoring (WM-Action).
 //!
 //! Classifier-free guidance drops the condition by zeroing its input (`keep[i] = false`).
@@ -51,15 +52,17 @@ impl CondMode {
         self != CondMode::Raw
     }
 
-    /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's width.
-    pub fn dit_widths(self, tokenizer_dim: usize) -> (usize, usize) {
+    /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's width and
+    /// the autoencoder's frames per latent frame.
+    pub fn dit_widths(self, tokenizer_dim: usize, frames_per_latent: usize) -> (usize, usize) {
         match self {
-            CondMode::Raw => (0, 2 * UNIFIED_DIM),
+            CondMode::Raw => (0, (frames_per_latent + 1) * UNIFIED_DIM),
             _ => (tokenizer_dim, 0),
         }
     }
 
-    /// The DiT condition for a batch of chunks generating `frames = horizon + 1` latent frames.
+    /// The DiT condition for a batch of chunks generating `1 + horizon / frames_per_latent`
+    /// latent frames.
     pub fn condition(
         self,
         tokenizer: Option<&UnitTokenizer>,
@@ -68,7 +71,7 @@ impl CondMode {
         device: &Device,
     ) -> Result<DitCondition, WmError> {
         let b = chunks.len();
-        let (h, u) = (chunks.horizon, UNIFIED_DIM);
+        let (h, u, g) = (chunks.horizon, UNIFIED_DIM, chunks.frames_per_latent);
         if keep.len() != b {
             return Err(WmError::Internal(format!(
                 "{} keep flags for {b} chunks",
@@ -78,21 +81,25 @@ impl CondMode {
         let mask = |row: usize| if keep[row] { 1.0 } else { 0.0 };
         match self {
             CondMode::Raw => {
-                // Frame 0 (the clean conditioning frame) gets no action; frame j gets a_{j−1}.
-                let mut v = Vec::with_capacity(b * (h + 1) * 2 * u);
+                // Latent frame 0 (the clean conditioning frame) gets no action; latent frame j
+                // gets the actions of the frames it codes, a_{(j−1)g} … a_{jg−1}.
+                let lat = h / g;
+                let width = (g + 1) * u;
+                let mut v = Vec::with_capacity(b * (lat + 1) * width);
                 for row in 0..b {
                     let state = &chunks.state[row * u..(row + 1) * u];
-                    for j in 0..=h {
+                    for j in 0..=lat {
                         if j == 0 {
-                            v.extend(std::iter::repeat_n(0.0, u));
+                            v.extend(std::iter::repeat_n(0.0, g * u));
                         } else {
-                            let a = &chunks.actions[(row * h + j - 1) * u..(row * h + j) * u];
+                            let from = (row * h + (j - 1) * g) * u;
+                            let a = &chunks.actions[from..from + g * u];
                             v.extend(a.iter().map(|x| x * mask(row)));
                         }
                         v.extend(state.iter().map(|x| x * mask(row)));
                     }
                 }
-                let per_frame = Tensor::from_data(TensorData::new(v, [b, h + 1, 2 * u]), device);
+                let per_frame = Tensor::from_data(TensorData::new(v, [b, lat + 1, width]), device);
                 Ok(DitCondition {
                     context: None,
                     per_frame: Some(per_frame),
@@ -152,12 +159,16 @@ pub struct ChunkBatch {
     pub state: Vec<f32>,
     pub embodiment_ids: Vec<u32>,
     pub horizon: usize,
+    /// The autoencoder's frames per latent frame (divides `horizon`).
+    pub frames_per_latent: usize,
 }
 
 impl ChunkBatch {
-    pub fn new(horizon: usize) -> ChunkBatch {
+    pub fn new(horizon: usize, frames_per_latent: usize) -> ChunkBatch {
+        debug_assert!(frames_per_latent > 0 && horizon.is_multiple_of(frames_per_latent));
         ChunkBatch {
             horizon,
+            frames_per_latent,
             ..ChunkBatch::default()
         }
     }

@@ -175,13 +175,21 @@ impl WorldModel {
         if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
             return bad("horizon, sampler steps and max_chunks must be positive".into());
         }
+        autoencoder.config.validate().map_err(WmError::checkpoint)?;
+        let frames_per_latent = autoencoder.temporal_factor();
+        if !config.horizon.is_multiple_of(frames_per_latent) {
+            return bad(format!(
+                "horizon {} is not a multiple of the autoencoder's temporal factor {frames_per_latent}",
+                config.horizon
+            ));
+        }
         let tokenizer_dim = tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim);
         match (config.cond.uses_tokenizer(), &tokenizer) {
             (true, None) => return bad(format!("mode `{}` needs {TOKENIZER_DIR}/", config.cond)),
             (false, Some(_)) => return bad(format!("mode `{}` takes no tokenizer", config.cond)),
             _ => {}
         }
-        let widths = config.cond.dit_widths(tokenizer_dim);
+        let widths = config.cond.dit_widths(tokenizer_dim, frames_per_latent);
         if widths != (config.dit.context_dim, config.dit.frame_cond_dim) {
             return bad(format!(
                 "mode `{}` needs DiT condition widths (context {}, per-frame {}), the config has ({}, {})",

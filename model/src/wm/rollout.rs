@@ -214,22 +214,24 @@ impl WorldModel {
         let device = self.device().clone();
         let n = group.len();
         let hz = self.config.horizon;
+        let g = self.autoencoder.temporal_factor();
+        let lat = self.latent_frames();
         let (c, lh, lw) = self.latent_shape();
         let per = c * lh * lw;
 
         let mut x0 = Vec::with_capacity(n * per);
-        let mut noise = Vec::with_capacity(n * hz * per);
-        let mut chunks = ChunkBatch::new(hz);
+        let mut noise = Vec::with_capacity(n * lat * per);
+        let mut chunks = ChunkBatch::new(hz, g);
         let mut weights = Vec::with_capacity(n);
         for r in group.iter_mut() {
             x0.extend_from_slice(&r.latent);
-            noise.extend((0..hz * per).map(|_| r.rng.normal() as f32));
+            noise.extend((0..lat * per).map(|_| r.rng.normal() as f32));
             let (actions, state) = &r.chunks[r.done];
             chunks.push(actions, state, r.embodiment_id);
             weights.push(r.guidance as f32);
         }
         let x0 = Tensor::<5>::from_data(TensorData::new(x0, [n, 1, c, lh, lw]), &device);
-        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, hz, c, lh, lw]), &device);
+        let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), &device);
         let cfg = weights.iter().any(|&w| w != 1.0);
         let keep: Vec<bool> = if cfg {
             (0..2 * n).map(|i| i < n).collect()
@@ -274,7 +276,7 @@ impl WorldModel {
         let latents = sampler.sample(noise, velocity);
         let decoded = self
             .autoencoder
-            .decode_frames(latents.reshape([n * hz, c, lh, lw]));
+            .decode_frames(latents.reshape([n * lat, c, lh, lw]));
         let frames = tensor_to_frames(decoded)?;
         let chunked: Vec<Vec<Frame>> = frames.chunks_exact(hz).map(<[Frame]>::to_vec).collect();
         let last: Vec<&Frame> = chunked.iter().filter_map(|f| f.last()).collect();
@@ -286,7 +288,7 @@ impl WorldModel {
         Ok(chunked)
     }
 
-    /// The DiT's velocity for the `horizon` noisy frames `x` following the clean frames `x0`.
+    /// The DiT's velocity for a chunk's noisy latent frames `x` following the clean frame `x0`.
     fn velocity(
         &self,
         x0: Tensor<5>,
@@ -295,10 +297,15 @@ impl WorldModel {
         rows: usize,
         cond: &DitCondition,
     ) -> Tensor<5> {
-        let hz = self.config.horizon;
+        let lat = self.latent_frames();
         let input = Tensor::cat(vec![x0, x], 1);
-        let times = frame_times(&vec![tau; rows], hz, self.device());
-        self.dit.forward(input, times, cond).narrow(1, 1, hz)
+        let times = frame_times(&vec![tau; rows], lat, self.device());
+        self.dit.forward(input, times, cond).narrow(1, 1, lat)
+    }
+
+    /// Latent frames a chunk generates: `horizon / T` for the autoencoder's temporal factor `T`.
+    pub fn latent_frames(&self) -> usize {
+        self.config.horizon / self.autoencoder.temporal_factor()
     }
 
     /// `(C, h, w)` of one frame's latent.
@@ -345,12 +352,13 @@ impl WorldModel {
     }
 }
 
-/// Per-frame times `[rows, 1 + horizon]` for one τ per row: the conditioning frame is clean (τ = 1).
-pub fn frame_times(tau: &[f64], horizon: usize, device: &burn::tensor::Device) -> Tensor<2> {
-    let mut t = Vec::with_capacity(tau.len() * (horizon + 1));
+/// Per-latent-frame times `[rows, 1 + frames]` for one τ per row: the conditioning frame is clean
+/// (τ = 1).
+pub fn frame_times(tau: &[f64], frames: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    let mut t = Vec::with_capacity(tau.len() * (frames + 1));
     for &x in tau {
         t.push(1.0f32);
-        t.extend(std::iter::repeat_n(x as f32, horizon));
+        t.extend(std::iter::repeat_n(x as f32, frames));
     }
-    Tensor::from_data(TensorData::new(t, [tau.len(), horizon + 1]), device)
+    Tensor::from_data(TensorData::new(t, [tau.len(), frames + 1]), device)
 }

@@ -78,7 +78,13 @@ pub fn tiny_normalizers() -> Result<Vec<Normalizer>, WmError> {
 
 /// The tiny model's config for `cond` (condition widths follow the tiny tokenizer).
 pub fn tiny_config(cond: CondMode) -> WmConfig {
-    let (context_dim, frame_cond_dim) = cond.dit_widths(tiny_unit_config().vq_cfg.e_dim);
+    tiny_config_with(cond, 1)
+}
+
+/// The tiny model's config for `cond` over an autoencoder of `temporal_factor`.
+pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
+    let (context_dim, frame_cond_dim) =
+        cond.dit_widths(tiny_unit_config().vq_cfg.e_dim, temporal_factor);
     WmConfig {
         cond,
         dit: DitConfig {
@@ -117,7 +123,16 @@ pub fn tiny_config(cond: CondMode) -> WmConfig {
 /// re-drawn so that the untrained model still depends on its inputs (tests can tell conditions
 /// apart).
 pub fn tiny_model(cond: CondMode, device: &Device) -> Result<WorldModel, WmError> {
-    let config = tiny_config(cond);
+    tiny_model_with(cond, 1, device)
+}
+
+/// [`tiny_model`] over an autoencoder of `temporal_factor` frames per latent frame.
+pub fn tiny_model_with(
+    cond: CondMode,
+    temporal_factor: usize,
+    device: &Device,
+) -> Result<WorldModel, WmError> {
+    let config = tiny_config_with(cond, temporal_factor);
     let mut dit = config.dit.init(device);
     let d = config.dit.hidden;
     let lin = |i, o| burn::nn::LinearConfig::new(i, o).init(device);
@@ -130,6 +145,7 @@ pub fn tiny_model(cond: CondMode, device: &Device) -> Result<WorldModel, WmError
         channels: vec![8, 8, 16],
         latent_channels: 4,
         latent_scale: 1.0,
+        temporal_factor,
     }
     .init(device);
     let tokenizer = if cond.uses_tokenizer() {

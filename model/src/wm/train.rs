@@ -1,7 +1,7 @@
 //! The world model's training objective and weight averaging.
 //!
 //! Flow matching on a chunk: the conditioning frame's latent stays clean (τ = 1) and is left out
-//! of the loss; the `horizon` frames after it are noised to `X^τ = τ·X + (1 − τ)·ε` and the DiT
+//! of the loss; the latent frames after it are noised to `X^τ = τ·X + (1 − τ)·ε` and the DiT
 //! regresses the velocity `X − ε`.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
@@ -11,8 +11,8 @@ use super::dit::{Dit, DitCondition};
 use super::flow::{interpolate, target_velocity};
 use super::rollout::frame_times;
 
-/// `‖v(X^τ, τ) − (X − ε)‖²` averaged over the generated frames. `latents [B, 1 + H, C, h, w]`
-/// are clean, `noise [B, H, C, h, w]`, one `tau` per sample.
+/// `‖v(X^τ, τ) − (X − ε)‖²` averaged over the generated frames. `latents [B, 1 + L, C, h, w]`
+/// are clean, `noise [B, L, C, h, w]`, one `tau` per sample.
 pub fn flow_matching_loss(
     dit: &Dit,
     latents: Tensor<5>,
