@@ -7,7 +7,9 @@
 //! the convolution at load time: `W' = W / √(var + ε)`, `b' = β − mean / √(var + ε)`.
 //! Weights: `weights/i3d_kinetics400.safetensors` (converted by `tools/convert_i3d.py`).
 
+use crate::conv::{CpuConv, is_cpu};
 use crate::error::{Result, invalid};
+use crate::pool::max_pool3d;
 use crate::weights::{WeightFile, weights_dir};
 use burn::tensor::module::{conv3d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions, PadMode};
@@ -30,13 +32,68 @@ fn same_padding(size: usize, kernel: usize, stride: usize) -> (usize, usize) {
 
 /// Conv3d + folded BatchNorm + ReLU ("Unit3D").
 struct Unit {
-    weight: Tensor<5>,
-    bias: Tensor<1>,
+    weights: Weights,
     kernel: [usize; 3],
     stride: [usize; 3],
 }
 
+/// A convolution's weights: on the CPU device for [`CpuConv`], elsewhere as burn tensors.
+enum Weights {
+    Cpu(CpuConv),
+    /// `(weight, bias)`, boxed: a tensor handle is large.
+    Burn(Box<(Tensor<5>, Tensor<1>)>),
+}
+
+/// The folded weights `[out, inp, kd, kh, kw]` and bias of unit `name`.
+fn folded(
+    file: &WeightFile,
+    name: &str,
+    out: usize,
+    inp: usize,
+    kernel: [usize; 3],
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let shape = [out, inp, kernel[0], kernel[1], kernel[2]];
+    let mut w = file.values(&format!("{name}.conv.weight"), &shape)?;
+    let mean = file.values(&format!("{name}.bn.mean"), &[out])?;
+    let var = file.values(&format!("{name}.bn.var"), &[out])?;
+    let beta = file.values(&format!("{name}.bn.bias"), &[out])?;
+    let per_out = w.len() / out;
+    let mut bias = vec![0.0f32; out];
+    for o in 0..out {
+        let inv = 1.0 / (var[o] + BN_EPS).sqrt();
+        w[o * per_out..(o + 1) * per_out]
+            .iter_mut()
+            .for_each(|v| *v *= inv);
+        bias[o] = beta[o] - mean[o] * inv;
+    }
+    Ok((w, bias))
+}
+
 impl Unit {
+    fn new(
+        (w, bias): (Vec<f32>, Vec<f32>),
+        inp: usize,
+        kernel: [usize; 3],
+        stride: [usize; 3],
+        device: &Device,
+    ) -> Unit {
+        let out = bias.len();
+        let weights = if is_cpu(device) {
+            Weights::Cpu(CpuConv::new(w, bias, out, inp, kernel, stride))
+        } else {
+            let shape = [out, inp, kernel[0], kernel[1], kernel[2]];
+            Weights::Burn(Box::new((
+                Tensor::from_data(TensorData::new(w, shape), device),
+                Tensor::from_data(TensorData::new(bias, [out]), device),
+            )))
+        };
+        Unit {
+            weights,
+            kernel,
+            stride,
+        }
+    }
+
     fn load(
         file: &WeightFile,
         name: &str,
@@ -46,26 +103,8 @@ impl Unit {
         stride: [usize; 3],
         device: &Device,
     ) -> Result<Unit> {
-        let shape = [out, inp, kernel[0], kernel[1], kernel[2]];
-        let mut w = file.values(&format!("{name}.conv.weight"), &shape)?;
-        let mean = file.values(&format!("{name}.bn.mean"), &[out])?;
-        let var = file.values(&format!("{name}.bn.var"), &[out])?;
-        let beta = file.values(&format!("{name}.bn.bias"), &[out])?;
-        let per_out = w.len() / out;
-        let mut bias = vec![0.0f32; out];
-        for o in 0..out {
-            let inv = 1.0 / (var[o] + BN_EPS).sqrt();
-            w[o * per_out..(o + 1) * per_out]
-                .iter_mut()
-                .for_each(|v| *v *= inv);
-            bias[o] = beta[o] - mean[o] * inv;
-        }
-        Ok(Unit {
-            weight: Tensor::from_data(TensorData::new(w, shape), device),
-            bias: Tensor::from_data(TensorData::new(bias, [out]), device),
-            kernel,
-            stride,
-        })
+        let values = folded(file, name, out, inp, kernel)?;
+        Ok(Unit::new(values, inp, kernel, stride, device))
     }
 
     /// `[B, C, T, H, W]` → `[B, out, T', H', W']`.
@@ -76,6 +115,10 @@ impl Unit {
             same_padding(h, self.kernel[1], self.stride[1]),
             same_padding(w, self.kernel[2], self.stride[2]),
         ];
+        let (weight, bias) = match &self.weights {
+            Weights::Cpu(conv) => return conv.forward_tensor(x, pads, true),
+            Weights::Burn(wb) => wb.as_ref().clone(),
+        };
         let symmetric = pads.iter().all(|(a, b)| a == b);
         let (x, padding) = if symmetric {
             (x, pads.map(|(a, _)| a))
@@ -89,19 +132,28 @@ impl Unit {
             )
         };
         let options = ConvOptions::new(self.stride, padding, [1, 1, 1], 1);
-        burn::tensor::activation::relu(conv3d(
-            x,
-            self.weight.clone(),
-            Some(self.bias.clone()),
-            options,
-        ))
+        burn::tensor::activation::relu(conv3d(x, weight, Some(bias), options))
     }
 }
 
-/// 3-D max-pool with TF "SAME" padding, done as a spatial then a temporal 2-D pool (a box max is
-/// separable).
+/// 3-D max-pool with TF "SAME" padding (−∞): [`max_pool3d`] on the CPU; elsewhere burn's, as a
+/// spatial then a temporal 2-D pool (a box max is separable).
 fn max_pool_same(x: Tensor<5>, kernel: [usize; 3], stride: [usize; 3]) -> Tensor<5> {
     let [b, c, t, h, w] = x.dims();
+    let device = x.device();
+    if is_cpu(&device) {
+        let pads = [
+            same_padding(t, kernel[0], stride[0]),
+            same_padding(h, kernel[1], stride[1]),
+            same_padding(w, kernel[2], stride[2]),
+        ];
+        let values = x
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap_or_else(|e| panic!("pool input is not f32: {e:?}")); // I3D makes f32 only
+        let (y, [t2, h2, w2]) = max_pool3d(&values, b * c, [t, h, w], kernel, stride, pads);
+        return Tensor::from_data(TensorData::new(y, [b, c, t2, h2, w2]), &device);
+    }
     let ph = same_padding(h, kernel[1], stride[1]);
     let pw = same_padding(w, kernel[2], stride[2]);
     let spatial = MaxPoolOptions::new([kernel[1], kernel[2]])
@@ -145,15 +197,18 @@ impl Mixed {
         let unit = |branch: &str, o, i, k| {
             Unit::load(file, &format!("{name}.{branch}"), o, i, k, one, device)
         };
-        let b0 = unit("Branch_0_Conv3d_0a_1x1", out[0], inp, one)?;
-        let b1a = unit("Branch_1_Conv3d_0a_1x1", out[1], inp, one)?;
-        let b2a = unit("Branch_2_Conv3d_0a_1x1", out[3], inp, one)?;
-        let heads = Unit {
-            weight: Tensor::cat(vec![b0.weight, b1a.weight, b2a.weight], 0),
-            bias: Tensor::cat(vec![b0.bias, b1a.bias, b2a.bias], 0),
-            kernel: one,
-            stride: one,
-        };
+        // Output channels stacked: weights `[out, inp]` and biases concatenate.
+        let mut heads = (Vec::new(), Vec::new());
+        for (branch, o) in [
+            ("Branch_0_Conv3d_0a_1x1", out[0]),
+            ("Branch_1_Conv3d_0a_1x1", out[1]),
+            ("Branch_2_Conv3d_0a_1x1", out[3]),
+        ] {
+            let (w, b) = folded(file, &format!("{name}.{branch}"), o, inp, one)?;
+            heads.0.extend(w);
+            heads.1.extend(b);
+        }
+        let heads = Unit::new(heads, inp, one, one, device);
         Ok(Mixed {
             heads,
             widths: [out[0], out[1], out[3]],

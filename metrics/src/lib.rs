@@ -12,6 +12,7 @@
 //! confidence intervals, and [`eval`] is the library part of the batch evaluation job.
 
 pub mod compare;
+pub mod conv;
 pub mod epe;
 pub mod error;
 pub mod eval;
@@ -20,6 +21,7 @@ pub mod fvd;
 pub mod i3d;
 pub mod lpips;
 pub mod pair;
+pub mod pool;
 pub mod psnr;
 pub mod ssim;
 pub mod summary;

@@ -6,6 +6,7 @@
 //! [-1, 1] and then through LPIPS's scaling layer `(x − shift) / scale`.
 //! Weights: `weights/lpips_alex.safetensors` (converted by `tools/convert_lpips_alex.py`).
 
+use crate::conv::{CpuConv, is_cpu};
 use crate::error::{Result, invalid};
 use crate::pair::check_pair;
 use crate::weights::{WeightFile, weights_dir};
@@ -30,11 +31,41 @@ pub const MIN_SIZE: u32 = 31;
 /// Frames per forward pass (bounded memory on long videos).
 const BATCH: usize = 16;
 
-struct Conv {
+/// A convolution: on the CPU device as a [`CpuConv`], elsewhere as burn tensors.
+enum Conv {
+    Cpu { conv: CpuConv, padding: usize },
+    Burn(Box<BurnConv>),
+}
+
+struct BurnConv {
     weight: Tensor<4>,
     bias: Tensor<1>,
     stride: usize,
     padding: usize,
+}
+
+impl Conv {
+    /// `relu(conv(x))`.
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        match self {
+            Conv::Cpu { conv, padding } => {
+                let [n, c, h, w] = x.dims();
+                let p = (*padding, *padding);
+                let y = conv.forward_tensor(x.reshape([n, c, 1, h, w]), [(0, 0), p, p], true);
+                let [_, o, _, oh, ow] = y.dims();
+                y.reshape([n, o, oh, ow])
+            }
+            Conv::Burn(c) => {
+                let options = ConvOptions::new([c.stride; 2], [c.padding; 2], [1, 1], 1);
+                burn::tensor::activation::relu(conv2d(
+                    x,
+                    c.weight.clone(),
+                    Some(c.bias.clone()),
+                    options,
+                ))
+            }
+        }
+    }
 }
 
 pub struct Lpips {
@@ -57,11 +88,29 @@ impl Lpips {
         let mut convs = Vec::new();
         let mut heads = Vec::new();
         for (i, &(out, inp, k, stride, padding)) in CONVS.iter().enumerate() {
-            convs.push(Conv {
-                weight: file.tensor(&format!("conv{}.weight", i + 1), [out, inp, k, k], device)?,
-                bias: file.tensor(&format!("conv{}.bias", i + 1), [out], device)?,
-                stride,
-                padding,
+            let (weight, bias) = (
+                format!("conv{}.weight", i + 1),
+                format!("conv{}.bias", i + 1),
+            );
+            convs.push(if is_cpu(device) {
+                Conv::Cpu {
+                    conv: CpuConv::new(
+                        file.values(&weight, &[out, inp, k, k])?,
+                        file.values(&bias, &[out])?,
+                        out,
+                        inp,
+                        [1, k, k],
+                        [1, stride, stride],
+                    ),
+                    padding,
+                }
+            } else {
+                Conv::Burn(Box::new(BurnConv {
+                    weight: file.tensor(&weight, [out, inp, k, k], device)?,
+                    bias: file.tensor(&bias, [out], device)?,
+                    stride,
+                    padding,
+                }))
             });
             heads.push(file.tensor(&format!("lin{i}.weight"), [1, out, 1, 1], device)?);
         }
@@ -84,13 +133,7 @@ impl Lpips {
             if i == 1 || i == 2 {
                 x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]));
             }
-            let options = ConvOptions::new([c.stride; 2], [c.padding; 2], [1, 1], 1);
-            x = burn::tensor::activation::relu(conv2d(
-                x,
-                c.weight.clone(),
-                Some(c.bias.clone()),
-                options,
-            ));
+            x = c.forward(x);
             feats.push(x.clone());
         }
         feats
