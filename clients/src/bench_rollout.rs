@@ -164,9 +164,9 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
     // The DiT alone: one forward at the batch a guided or unguided sampler step uses.
     let rows = if info.default_guidance != 1.0 { 2 } else { 1 };
     let (c, h, w) = wm.latent_shape();
-    let t = info.horizon + 1;
+    let t = wm.latent_frames() + 1;
     let x = Tensor::<5>::random([rows, t, c, h, w], Distribution::Normal(0.0, 1.0), &device);
-    let tau = frame_times(&vec![0.5; rows], info.horizon, &device);
+    let tau = frame_times(&vec![0.5; rows], wm.latent_frames(), &device);
     let cfg = &wm.config.dit;
     let cond = DitCondition {
         context: (cfg.context_dim > 0)
