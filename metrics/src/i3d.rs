@@ -30,6 +30,11 @@ fn same_padding(size: usize, kernel: usize, stride: usize) -> (usize, usize) {
     (total / 2, total - total / 2)
 }
 
+/// [`same_padding`] of each of (T, H, W).
+fn same_pads(dims: [usize; 3], kernel: [usize; 3], stride: [usize; 3]) -> [(usize, usize); 3] {
+    [0, 1, 2].map(|i| same_padding(dims[i], kernel[i], stride[i]))
+}
+
 /// Conv3d + folded BatchNorm + ReLU ("Unit3D").
 struct Unit {
     weights: Weights,
@@ -110,11 +115,7 @@ impl Unit {
     /// `[B, C, T, H, W]` → `[B, out, T', H', W']`.
     fn forward(&self, x: Tensor<5>) -> Tensor<5> {
         let [_, _, t, h, w] = x.dims();
-        let pads = [
-            same_padding(t, self.kernel[0], self.stride[0]),
-            same_padding(h, self.kernel[1], self.stride[1]),
-            same_padding(w, self.kernel[2], self.stride[2]),
-        ];
+        let pads = same_pads([t, h, w], self.kernel, self.stride);
         let (weight, bias) = match &self.weights {
             Weights::Cpu(conv) => return conv.forward_tensor(x, pads, true),
             Weights::Burn(wb) => wb.as_ref().clone(),
@@ -142,11 +143,7 @@ fn max_pool_same(x: Tensor<5>, kernel: [usize; 3], stride: [usize; 3]) -> Tensor
     let [b, c, t, h, w] = x.dims();
     let device = x.device();
     if is_cpu(&device) {
-        let pads = [
-            same_padding(t, kernel[0], stride[0]),
-            same_padding(h, kernel[1], stride[1]),
-            same_padding(w, kernel[2], stride[2]),
-        ];
+        let pads = same_pads([t, h, w], kernel, stride);
         let values = x
             .into_data()
             .try_into_vec::<f32>()

@@ -14,6 +14,20 @@ fn observation(seed: u8) -> Frame {
     })
 }
 
+/// Largest per-pixel difference between two equally long videos, in 1/255 steps.
+fn max_pixel_diff(a: &[Frame], b: &[Frame]) -> u8 {
+    a.iter()
+        .zip(b)
+        .flat_map(|(a, b)| {
+            a.as_raw()
+                .iter()
+                .zip(b.as_raw())
+                .map(|(x, y)| x.abs_diff(*y))
+        })
+        .max()
+        .unwrap()
+}
+
 fn spec(wm: &WorldModel, embodiment: &str, chunks: usize, seed: u64) -> RolloutSpec {
     let info = wm.info();
     let e = info
@@ -93,17 +107,7 @@ fn batching_does_not_change_a_rollout_and_mixed_requests_batch() {
         .unwrap();
     assert_eq!(seen, vec![(0, 0), (1, 0), (2, 0), (0, 1), (1, 1), (1, 2)]);
     assert_eq!([batch[0].len(), batch[1].len(), batch[2].len()], [8, 12, 4]);
-    let max_diff = alone[0]
-        .iter()
-        .zip(&batch[0])
-        .flat_map(|(a, b)| {
-            a.as_raw()
-                .iter()
-                .zip(b.as_raw())
-                .map(|(x, y)| x.abs_diff(*y))
-        })
-        .max()
-        .unwrap();
+    let max_diff = max_pixel_diff(&alone[0], &batch[0]);
     assert!(
         max_diff <= 1,
         "batch companions changed the frames by {max_diff}/255"
@@ -227,17 +231,7 @@ fn temporally_compressed_autoencoders_generate_whole_chunks() {
             )
             .unwrap();
         assert_eq!(both[0].len(), 4);
-        let diff = alone[0]
-            .iter()
-            .zip(&both[1])
-            .flat_map(|(a, b)| {
-                a.as_raw()
-                    .iter()
-                    .zip(b.as_raw())
-                    .map(|(x, y)| x.abs_diff(*y))
-            })
-            .max()
-            .unwrap();
+        let diff = max_pixel_diff(&alone[0], &both[1]);
         assert!(
             diff <= 1,
             "{cond}, T = {t}: batching changed frames by {diff}"

@@ -308,8 +308,7 @@ impl Autoencoder {
         let mut h = d.conv_in.forward(z / self.config.latent_scale);
         if let Some(up) = &d.time_up {
             let t = self.temporal_factor();
-            let [n, _, lh, lw] = h.dims();
-            let c = h.dims()[1];
+            let [n, c, lh, lw] = h.dims();
             h = up.forward(h).reshape([n * t, c, lh, lw]);
         }
         let mut h = d.mid.forward(h);
@@ -480,13 +479,7 @@ mod tests {
     #[test]
     fn shapes_and_causality() {
         let device = Device::flex();
-        let ae = AutoencoderConfig {
-            channels: vec![8, 8, 16],
-            latent_channels: 4,
-            latent_scale: 1.0,
-            temporal_factor: 1,
-        }
-        .init(&device);
+        let ae = small(1).init(&device);
         let video = Tensor::<5>::random(
             [1, 3, 3, 32, 32],
             burn::tensor::Distribution::Uniform(-1.0, 1.0),
