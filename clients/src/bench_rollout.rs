@@ -70,8 +70,31 @@ struct Report {
     dit_forward_ms: f64,
     dit_gflops: f64,
     dit_fraction_of_peak: f64,
+    /// The same forward at the server's default batch (8 rollouts).
+    dit_batch_rows: usize,
+    dit_batch_forward_ms: f64,
+    dit_batch_gflops: f64,
+    dit_batch_fraction_of_peak: f64,
+    /// The autoencoder's part of one chunk: decoding its latent frames to `frames_per_chunk`
+    /// frames, and encoding the last one as the next chunk's conditioning frame.
+    decode_chunk_ms: f64,
+    encode_frame_ms: f64,
     peak_rss_mib: f64,
     sweep: Vec<SweepRow>,
+}
+
+/// Median seconds of `repeats` calls of `f`, after one warm-up call.
+fn median_of(repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let t0 = Instant::now();
+            f();
+            t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
 }
 
 fn peak_rss_mib() -> f64 {
@@ -161,32 +184,45 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
     let (first_chunk_s, rollout_s) = (median(&mut first), median(&mut total));
     let frames = (args.chunks * info.horizon) as f64;
 
-    // The DiT alone: one forward at the batch a guided or unguided sampler step uses.
-    let rows = if info.default_guidance != 1.0 { 2 } else { 1 };
+    // The DiT alone: one forward at the batch a guided or unguided sampler step uses, and at
+    // the server's default batch of 8 rollouts.
+    let cfg = &wm.config.dit;
     let (c, h, w) = wm.latent_shape();
     let t = wm.latent_frames() + 1;
-    let x = Tensor::<5>::random([rows, t, c, h, w], Distribution::Normal(0.0, 1.0), &device);
-    let tau = frame_times(&vec![0.5; rows], wm.latent_frames(), &device);
-    let cfg = &wm.config.dit;
-    let cond = DitCondition {
-        context: (cfg.context_dim > 0)
-            .then(|| Tensor::zeros([rows, info.unit_queries, cfg.context_dim], &device)),
-        per_frame: (cfg.frame_cond_dim > 0)
-            .then(|| Tensor::zeros([rows, t, cfg.frame_cond_dim], &device)),
+    let guided_rows = if info.default_guidance != 1.0 { 2 } else { 1 };
+    let time_dit = |rows: usize| {
+        let x = Tensor::<5>::random([rows, t, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let tau = frame_times(&vec![0.5; rows], wm.latent_frames(), &device);
+        let cond = DitCondition {
+            context: (cfg.context_dim > 0)
+                .then(|| Tensor::zeros([rows, info.unit_queries, cfg.context_dim], &device)),
+            per_frame: (cfg.frame_cond_dim > 0)
+                .then(|| Tensor::zeros([rows, t, cfg.frame_cond_dim], &device)),
+        };
+        let seconds = median_of(20, || {
+            let _ = wm.dit.forward(x.clone(), tau.clone(), &cond).into_data();
+        });
+        let macs = cfg.forward_macs(rows, t, h, w, info.unit_queries);
+        (seconds, 2.0 * macs as f64 / seconds / 1e9)
     };
-    let forward = || {
-        let _ = wm.dit.forward(x.clone(), tau.clone(), &cond).into_data();
-    };
-    forward();
-    let mut times = Vec::new();
-    for _ in 0..20 {
-        let t0 = Instant::now();
-        forward();
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    let dit_s = median(&mut times);
-    let macs = cfg.forward_macs(rows, t, h, w, info.unit_queries);
-    let gflops = 2.0 * macs as f64 / dit_s / 1e9;
+    let (dit_s, gflops) = time_dit(guided_rows);
+    let batch_rows = 8 * guided_rows;
+    let (dit_batch_s, batch_gflops) = time_dit(batch_rows);
+
+    // The autoencoder's share of a chunk: decoding its latent frames, re-encoding its last frame.
+    let latents = Tensor::<4>::random(
+        [wm.latent_frames(), c, h, w],
+        Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let decode_s = median_of(10, || {
+        let _ = wm.autoencoder.decode_frames(latents.clone()).into_data();
+    });
+    let [fh, fw] = [info.height, info.width];
+    let frame = Tensor::<4>::random([1, 3, fh, fw], Distribution::Uniform(-1.0, 1.0), &device);
+    let encode_s = median_of(10, || {
+        let _ = wm.autoencoder.encode_frames(frame.clone()).into_data();
+    });
 
     let mut sweep = Vec::new();
     let i3d = match args.sweep.is_empty() {
@@ -248,6 +284,12 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
         dit_forward_ms: dit_s * 1e3,
         dit_gflops: gflops,
         dit_fraction_of_peak: gflops / args.peak_gflops,
+        dit_batch_rows: batch_rows,
+        dit_batch_forward_ms: dit_batch_s * 1e3,
+        dit_batch_gflops: batch_gflops,
+        dit_batch_fraction_of_peak: batch_gflops / args.peak_gflops,
+        decode_chunk_ms: decode_s * 1e3,
+        encode_frame_ms: encode_s * 1e3,
         peak_rss_mib: peak_rss_mib(),
         sweep,
     };
@@ -264,12 +306,18 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
         info.fps
     );
     println!(
-        "DiT forward ({rows} rows x {t} frames): {:.2} ms, {:.1} GFLOP/s = {:.0}% of {} GFLOP/s; peak RSS {:.0} MiB",
+        "DiT forward ({guided_rows} rows x {t} frames): {:.2} ms, {:.1} GFLOP/s = {:.0}% of {} GFLOP/s; at {batch_rows} rows: {:.2} ms, {:.1} GFLOP/s = {:.0}%",
         report.dit_forward_ms,
         report.dit_gflops,
         100.0 * report.dit_fraction_of_peak,
         args.peak_gflops,
-        report.peak_rss_mib
+        report.dit_batch_forward_ms,
+        report.dit_batch_gflops,
+        100.0 * report.dit_batch_fraction_of_peak,
+    );
+    println!(
+        "autoencoder per chunk: decode {} frames {:.2} ms, encode the next conditioning frame {:.2} ms; peak RSS {:.0} MiB",
+        info.horizon, report.decode_chunk_ms, report.encode_frame_ms, report.peak_rss_mib
     );
     for r in &report.sweep {
         println!(

@@ -7,7 +7,6 @@
 //! the convolution at load time: `W' = W / √(var + ε)`, `b' = β − mean / √(var + ε)`.
 //! Weights: `weights/i3d_kinetics400.safetensors` (converted by `tools/convert_i3d.py`).
 
-use crate::conv::{CpuConv, is_cpu};
 use crate::error::{Result, invalid};
 use crate::pool::max_pool3d;
 use crate::weights::{WeightFile, weights_dir};
@@ -15,6 +14,7 @@ use burn::tensor::module::{conv3d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions, PadMode};
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::Path;
+use wmunit_kernels::{CpuConv, is_cpu};
 use wmunit_video::Frame;
 
 /// Frames per clip and the input side the network expects.

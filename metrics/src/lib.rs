@@ -12,7 +12,6 @@
 //! confidence intervals, and [`eval`] is the library part of the batch evaluation job.
 
 pub mod compare;
-pub mod conv;
 pub mod epe;
 pub mod error;
 pub mod eval;

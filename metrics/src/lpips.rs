@@ -6,7 +6,6 @@
 //! [-1, 1] and then through LPIPS's scaling layer `(x − shift) / scale`.
 //! Weights: `weights/lpips_alex.safetensors` (converted by `tools/convert_lpips_alex.py`).
 
-use crate::conv::{CpuConv, is_cpu};
 use crate::error::{Result, invalid};
 use crate::pair::check_pair;
 use crate::weights::{WeightFile, weights_dir};
@@ -14,6 +13,7 @@ use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::Path;
+use wmunit_kernels::{CpuConv, is_cpu};
 use wmunit_video::{Frame, Video};
 
 const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];

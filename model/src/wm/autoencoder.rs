@@ -19,9 +19,10 @@ use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
-use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
+
+use crate::nn::{conv2d, group_norm_silu, upsample2};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AutoencoderConfig {
@@ -112,10 +113,10 @@ impl ResBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = self.conv1.forward(silu(self.norm1.forward(x.clone())));
-        let h = self.conv2.forward(silu(self.norm2.forward(h)));
+        let h = conv2d(&self.conv1, group_norm_silu(&self.norm1, x.clone()));
+        let h = conv2d(&self.conv2, group_norm_silu(&self.norm2, h));
         let skip = match &self.skip {
-            Some(s) => s.forward(x),
+            Some(s) => conv2d(s, x),
             None => x,
         };
         skip + h
@@ -152,14 +153,6 @@ pub struct Autoencoder {
     pub decoder: Decoder,
     #[module(skip)]
     pub config: AutoencoderConfig,
-}
-
-/// Nearest-neighbour 2× upsampling, `[B, C, H, W]` → `[B, C, 2H, 2W]`.
-fn upsample2(x: Tensor<4>) -> Tensor<4> {
-    let [b, c, h, w] = x.dims();
-    x.reshape([b, c, h, 1, w, 1])
-        .expand([b, c, h, 2, w, 2])
-        .reshape([b, c, 2 * h, 2 * w])
 }
 
 /// A 3×3 convolution between `T` stacked maps of `c` channels and one (`down`) or back: only the
@@ -242,9 +235,9 @@ impl Autoencoder {
     /// The per-frame encoder trunk: `[N, 3, H, W]` → `[N, C, h, w]` features.
     fn encode_trunk(&self, x: Tensor<4>) -> Tensor<4> {
         let e = &self.encoder;
-        let mut h = e.conv_in.forward(x);
+        let mut h = conv2d(&e.conv_in, x);
         for (block, down) in e.blocks.iter().zip(&e.downs) {
-            h = down.forward(block.forward(h));
+            h = conv2d(down, block.forward(h));
         }
         e.mid.forward(h)
     }
@@ -252,7 +245,7 @@ impl Autoencoder {
     /// Features `[N, C, h, w]` (one map per latent) → scaled latents.
     fn encode_head(&self, h: Tensor<4>) -> Tensor<4> {
         let e = &self.encoder;
-        e.conv_out.forward(silu(e.norm_out.forward(h))) * self.config.latent_scale
+        conv2d(&e.conv_out, group_norm_silu(&e.norm_out, h)) * self.config.latent_scale
     }
 
     /// Single frames `[N, 3, H, W]` in [-1, 1] → scaled latents `[N, C, H/f, W/f]`, each frame
@@ -261,7 +254,7 @@ impl Autoencoder {
         let h = self.encode_trunk(x);
         let t = self.temporal_factor();
         let h = match &self.encoder.time_down {
-            Some(down) => down.forward(Tensor::cat(vec![h; t], 1)),
+            Some(down) => conv2d(down, Tensor::cat(vec![h; t], 1)),
             None => h,
         };
         self.encode_head(h)
@@ -277,7 +270,7 @@ impl Autoencoder {
         let h = match &self.encoder.time_down {
             Some(down) => {
                 let [_, c, lh, lw] = h.dims();
-                down.forward(h.reshape([n / t, t * c, lh, lw]))
+                conv2d(down, h.reshape([n / t, t * c, lh, lw]))
             }
             None => h,
         };
@@ -295,7 +288,7 @@ impl Autoencoder {
             Some(down) => {
                 let windows = l - t + 1;
                 let stacked = (0..t).map(|j| h.clone().narrow(0, j, windows)).collect();
-                down.forward(Tensor::cat(stacked, 1))
+                conv2d(down, Tensor::cat(stacked, 1))
             }
             None => h,
         };
@@ -305,17 +298,17 @@ impl Autoencoder {
     /// Scaled latents `[N, C, h, w]` → `T` frames each, `[N·T, 3, h·f, w·f]` (about [-1, 1]).
     pub fn decode_frames(&self, z: Tensor<4>) -> Tensor<4> {
         let d = &self.decoder;
-        let mut h = d.conv_in.forward(z / self.config.latent_scale);
+        let mut h = conv2d(&d.conv_in, z / self.config.latent_scale);
         if let Some(up) = &d.time_up {
             let t = self.temporal_factor();
             let [n, c, lh, lw] = h.dims();
-            h = up.forward(h).reshape([n * t, c, lh, lw]);
+            h = conv2d(up, h).reshape([n * t, c, lh, lw]);
         }
         let mut h = d.mid.forward(h);
         for (up, block) in d.ups.iter().zip(&d.blocks) {
-            h = block.forward(up.forward(upsample2(h)));
+            h = block.forward(conv2d(up, upsample2(h)));
         }
-        d.conv_out.forward(silu(d.norm_out.forward(h)))
+        conv2d(&d.conv_out, group_norm_silu(&d.norm_out, h))
     }
 
     /// Video `[B, 1 + k·T, 3, H, W]` → `[B, 1 + k, C, h, w]`: the first frame alone, then one
