@@ -1,6 +1,6 @@
-//! Element-wise activations over plain `f32` slices, in place and over every core. burn-flex's
-//! SiLU costs about 13 ns per element on one core (several passes and temporaries): in the
-//! autoencoder's decoder it took as long as the convolutions.
+//! Element-wise activations over plain `f32` slices, in place and over every core, on an `exp`
+//! that vectorises. burn-flex's SiLU costs about 13 ns per element on one core (several passes and
+//! temporaries), and libm's `exp`/`erf` calls keep the loops scalar.
 
 use rayon::prelude::*;
 
@@ -11,7 +11,7 @@ const CHUNK: usize = 1 << 15;
 pub fn silu_in_place(values: &mut [f32]) {
     values.par_chunks_mut(CHUNK).for_each(|c| {
         for v in c {
-            *v /= 1.0 + (-*v).exp();
+            *v = silu(*v);
         }
     });
 }
@@ -25,23 +25,40 @@ pub fn gelu_in_place(values: &mut [f32]) {
     });
 }
 
-/// erf from the complementary error function's Chebyshev-style fit (Numerical Recipes' `erfcc`,
-/// fractional error below 1.2e-7), in f64 and rounded once: within f32 rounding of libm's `erff`
-/// (which burn uses) at a fraction of its cost.
+/// `x·σ(x)` for one value.
+#[inline]
+pub fn silu(x: f32) -> f32 {
+    x / (1.0 + exp(-x))
+}
+
+/// eˣ in f32 (relative error below 2e-7 over the range where it is finite), written without
+/// calls so that loops over it vectorise: `2ᵏ·eʳ` with `k = round(x/ln 2)`, `|r| ≤ ln 2 / 2`, and a
+/// degree-7 Taylor polynomial for `eʳ`. Inputs are clamped to ±87 (results stay normal floats).
+#[inline]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 87.0);
+    let k = (x * std::f32::consts::LOG2_E).round();
+    // r = x − k·ln 2 in two parts (Cody–Waite), so r keeps its low bits.
+    let r = (x - k * 0.693_145_75) - k * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// erf to 1.5e-7 absolute (Abramowitz & Stegun 7.1.26), odd-extended.
+#[inline]
 fn erf(x: f32) -> f32 {
-    let z = f64::from(x).abs();
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -z * z - 1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let erfc = t * poly.exp();
-    let e = 1.0 - erfc;
-    (if x < 0.0 { -e } else { e }) as f32
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly = t
+        * (0.254_829_6
+            + t * (-0.284_496_72 + t * (1.421_413_8 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let e = 1.0 - poly * exp(-z * z);
+    e.copysign(x)
 }
 
 #[cfg(test)]
@@ -63,11 +80,23 @@ mod tests {
         ];
         for (x, want) in known {
             assert!(
-                (f64::from(erf(x)) - want).abs() < 2e-7,
+                (f64::from(erf(x)) - want).abs() < 3e-7,
                 "erf({x}) = {} vs {want}",
                 erf(x)
             );
         }
+    }
+
+    #[test]
+    fn exp_is_accurate_to_f32_rounding() {
+        for i in -8700..=8700 {
+            let x = i as f32 * 0.01;
+            let want = f64::from(x).exp();
+            let rel = (f64::from(exp(x)) - want).abs() / want;
+            assert!(rel < 3e-7, "exp({x}): {} vs {want}, relative {rel}", exp(x));
+        }
+        assert_eq!(exp(-200.0), exp(-87.0));
+        assert!(exp(200.0).is_finite());
     }
 
     #[test]

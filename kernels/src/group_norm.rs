@@ -4,6 +4,8 @@
 
 use rayon::prelude::*;
 
+use crate::activation::silu;
+
 /// `values` as `[N, C, S]` (`S = spatial` positions per channel), normalised per (sample, group
 /// of `C/groups` channels) with the biased variance, then `γ_c·x̂ + β_c` (`affine`: per-channel
 /// `γ`, `β`) and SiLU.
@@ -53,8 +55,7 @@ pub fn group_norm_silu_in_place(
                 let scale = (inv * f64::from(g)) as f32;
                 let shift = (f64::from(b) - mean * inv * f64::from(g)) as f32;
                 for v in plane {
-                    let y = *v * scale + shift;
-                    *v = y / (1.0 + (-y).exp());
+                    *v = silu(*v * scale + shift);
                 }
             }
         });
