@@ -439,7 +439,7 @@ fn health_reflection_model_info_and_encode_actions_answer() {
 
 #[test]
 fn shutdown_finishes_running_rollouts_and_refuses_new_ones() {
-    let s = TestServer::start(config(1, 4));
+    let mut s = TestServer::start(config(1, 4));
     let info = s.info();
     let mut c = s.client();
     let running = {
@@ -451,8 +451,10 @@ fn shutdown_finishes_running_rollouts_and_refuses_new_ones() {
         m.active == 1 || m.rollouts_completed == 1
     });
     let url = s.url.clone();
+    // `stop` keeps the runtime: dropping it (as `shutdown` does) would cancel the client task
+    // before it has read the rollout's last chunks.
+    s.stop();
     let rt_handle = s.rt.handle().clone();
-    s.shutdown();
     // The in-flight rollout ran to its end.
     let chunks = rt_handle.block_on(running).unwrap().unwrap();
     assert_eq!(chunks.len(), 4);

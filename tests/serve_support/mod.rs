@@ -87,10 +87,16 @@ impl TestServer {
         }
     }
 
-    pub fn shutdown(mut self) {
+    /// Shuts the server down gracefully and keeps the runtime, so tasks spawned on it (clients
+    /// of in-flight rollouts) can still be awaited.
+    pub fn stop(&mut self) {
         if let Some(s) = self.server.take() {
             self.rt.block_on(s.shutdown()).unwrap();
         }
+    }
+
+    pub fn shutdown(mut self) {
+        self.stop();
     }
 }
 
