@@ -10,7 +10,7 @@ use serve_support::{TestServer, collect, png, request};
 use tonic::Code;
 use wmunit_proto::v1 as pb;
 use wmunit_server::ServerConfig;
-use wmunit_server::convert::decode_frames;
+use wmunit_server::convert::{Limits, decode_frames};
 
 fn config(max_batch: usize, max_queue: usize) -> ServerConfig {
     ServerConfig {
@@ -18,12 +18,18 @@ fn config(max_batch: usize, max_queue: usize) -> ServerConfig {
         max_queue,
         max_message_bytes: 256 << 10,
         shutdown_grace: Duration::from_secs(10),
+        limits: Limits {
+            max_steps: SLOW_STEPS as usize,
+            ..Limits::default()
+        },
         ..ServerConfig::default()
     }
 }
 
-/// Steps that make a chunk of the tiny model take a noticeable time (tenths of a second).
-const SLOW_STEPS: u32 = 100;
+/// Steps that make a chunk of the tiny model take a noticeable time (a few tenths of a second on
+/// the CPU kernel; 100 steps finished 8 chunks inside the deadline test's 300 ms). Above the
+/// server's default limit, so these tests raise it.
+const SLOW_STEPS: u32 = 1000;
 
 #[test]
 fn chunks_stream_in_order_and_a_seed_fixes_the_frames() {

@@ -1,6 +1,7 @@
 //! `wmunit bench rollout`: speed of the world model on the CPU backend — time to the first chunk,
 //! generated frames per second over a K-chunk rollout, peak memory, and the DiT forward's
-//! achieved GFLOP/s (from its counted multiply-accumulates) against a stated machine peak.
+//! achieved GFLOP/s (from its counted multiply-accumulates) against this machine's peak (an FMA
+//! loop measured in the same run, or `--peak-gflops`), on the CPU kernel and on burn's forward.
 //! `--sweep` also scores rollouts of held-out episodes at several sampler step counts (PSNR, flow
 //! EPE and FVD against the recorded videos).
 
@@ -32,9 +33,10 @@ pub struct RolloutBenchArgs {
     /// Timed repeats of the whole rollout (the median is reported).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    /// The machine's peak GFLOP/s the DiT's rate is compared with.
-    #[arg(long, default_value_t = 400.0)]
-    peak_gflops: f64,
+    /// The machine's peak GFLOP/s the DiT's rate is compared with (default: measured in this run
+    /// with an FMA loop on every core).
+    #[arg(long)]
+    peak_gflops: Option<f64>,
     /// Also score held-out rollouts at these sampler step counts (comma-separated).
     #[arg(long, value_delimiter = ',')]
     sweep: Vec<usize>,
@@ -67,6 +69,9 @@ struct Report {
     rollout_s: f64,
     frames_per_s: f64,
     realtime_factor: f64,
+    /// The peak the rates are compared with, and whether it was measured here.
+    peak_gflops: f64,
+    peak_measured: bool,
     dit_forward_ms: f64,
     dit_gflops: f64,
     dit_fraction_of_peak: f64,
@@ -75,6 +80,12 @@ struct Report {
     dit_batch_forward_ms: f64,
     dit_batch_gflops: f64,
     dit_batch_fraction_of_peak: f64,
+    /// Whether the forwards above ran on the fused CPU kernel (what rollouts use on this device).
+    dit_cpu_kernel: bool,
+    /// burn's own forward of the same network, same inputs (the kernel's reference), batch 1 and
+    /// the server's batch.
+    dit_burn_forward_ms: f64,
+    dit_burn_batch_forward_ms: f64,
     /// The autoencoder's part of one chunk: decoding its latent frames to `frames_per_chunk`
     /// frames, and encoding the last one as the next chunk's conditioning frame.
     decode_chunk_ms: f64,
@@ -93,8 +104,12 @@ fn median_of(repeats: usize, mut f: impl FnMut()) -> f64 {
             t0.elapsed().as_secs_f64()
         })
         .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    median(&mut times)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn peak_rss_mib() -> f64 {
@@ -177,10 +192,6 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
         total.push(t0.elapsed().as_secs_f64());
         first.push(t_first.unwrap_or(f64::NAN));
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     let (first_chunk_s, rollout_s) = (median(&mut first), median(&mut total));
     let frames = (args.chunks * info.horizon) as f64;
 
@@ -190,7 +201,8 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
     let (c, h, w) = wm.latent_shape();
     let t = wm.latent_frames() + 1;
     let guided_rows = if info.default_guidance != 1.0 { 2 } else { 1 };
-    let time_dit = |rows: usize| {
+    // `kernel`: the forward rollouts use (the CPU kernel on this device); else burn's own.
+    let time_dit = |rows: usize, kernel: bool| {
         let x = Tensor::<5>::random([rows, t, c, h, w], Distribution::Normal(0.0, 1.0), &device);
         let tau = frame_times(&vec![0.5; rows], wm.latent_frames(), &device);
         let cond = DitCondition {
@@ -200,14 +212,23 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
                 .then(|| Tensor::zeros([rows, t, cfg.frame_cond_dim], &device)),
         };
         let seconds = median_of(20, || {
-            let _ = wm.dit.forward(x.clone(), tau.clone(), &cond).into_data();
+            let v = match kernel {
+                true => wm.dit_forward(x.clone(), tau.clone(), &cond),
+                false => wm.dit().forward(x.clone(), tau.clone(), &cond),
+            };
+            let _ = v.into_data();
         });
         let macs = cfg.forward_macs(rows, t, h, w, info.unit_queries);
         (seconds, 2.0 * macs as f64 / seconds / 1e9)
     };
-    let (dit_s, gflops) = time_dit(guided_rows);
+    let (dit_s, gflops) = time_dit(guided_rows, true);
     let batch_rows = 8 * guided_rows;
-    let (dit_batch_s, batch_gflops) = time_dit(batch_rows);
+    let (dit_batch_s, batch_gflops) = time_dit(batch_rows, true);
+    let (burn_s, _) = time_dit(guided_rows, false);
+    let (burn_batch_s, _) = time_dit(batch_rows, false);
+    let peak = args
+        .peak_gflops
+        .unwrap_or_else(|| wmunit_kernels::peak::fma_peak_gflops(300, 5));
 
     // The autoencoder's share of a chunk: decoding its latent frames, re-encoding its last frame.
     let latents = Tensor::<4>::random(
@@ -281,13 +302,18 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
         rollout_s,
         frames_per_s: frames / rollout_s,
         realtime_factor: frames / rollout_s / info.fps,
+        peak_gflops: peak,
+        peak_measured: args.peak_gflops.is_none(),
         dit_forward_ms: dit_s * 1e3,
         dit_gflops: gflops,
-        dit_fraction_of_peak: gflops / args.peak_gflops,
+        dit_fraction_of_peak: gflops / peak,
         dit_batch_rows: batch_rows,
         dit_batch_forward_ms: dit_batch_s * 1e3,
         dit_batch_gflops: batch_gflops,
-        dit_batch_fraction_of_peak: batch_gflops / args.peak_gflops,
+        dit_batch_fraction_of_peak: batch_gflops / peak,
+        dit_cpu_kernel: wm.dit_on_cpu_kernel(),
+        dit_burn_forward_ms: burn_s * 1e3,
+        dit_burn_batch_forward_ms: burn_batch_s * 1e3,
         decode_chunk_ms: decode_s * 1e3,
         encode_frame_ms: encode_s * 1e3,
         peak_rss_mib: peak_rss_mib(),
@@ -306,14 +332,34 @@ pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
         info.fps
     );
     println!(
-        "DiT forward ({guided_rows} rows x {t} frames): {:.2} ms, {:.1} GFLOP/s = {:.0}% of {} GFLOP/s; at {batch_rows} rows: {:.2} ms, {:.1} GFLOP/s = {:.0}%",
+        "DiT forward ({guided_rows} rows x {t} frames): {:.2} ms, {:.1} GFLOP/s = {:.0}% of {:.0} GFLOP/s ({}); at {batch_rows} rows: {:.2} ms, {:.1} GFLOP/s = {:.0}%",
         report.dit_forward_ms,
         report.dit_gflops,
         100.0 * report.dit_fraction_of_peak,
-        args.peak_gflops,
+        peak,
+        match (
+            report.peak_measured,
+            wmunit_kernels::peak::wider_vectors_than_measured()
+        ) {
+            (false, _) => "given",
+            (true, false) => "FMA loop, this run",
+            (true, true) =>
+                "FMA loop on 256-bit vectors, this run; this CPU has AVX-512, so up to 2x more",
+        },
         report.dit_batch_forward_ms,
         report.dit_batch_gflops,
         100.0 * report.dit_batch_fraction_of_peak,
+    );
+    println!(
+        "  {}; burn's forward of the same network: {:.2} ms ({:.1}x), at {batch_rows} rows {:.2} ms ({:.1}x)",
+        match report.dit_cpu_kernel {
+            true => "on the fused CPU kernel",
+            false => "on burn's operations (no CPU kernel on this device)",
+        },
+        report.dit_burn_forward_ms,
+        report.dit_burn_forward_ms / report.dit_forward_ms,
+        report.dit_burn_batch_forward_ms,
+        report.dit_burn_batch_forward_ms / report.dit_batch_forward_ms,
     );
     println!(
         "autoencoder per chunk: decode {} frames {:.2} ms, encode the next conditioning frame {:.2} ms; peak RSS {:.0} MiB",

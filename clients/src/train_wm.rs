@@ -495,7 +495,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 .load_from(&mut SafetensorsStore::from_file(&legacy))
                 .map_err(|e| anyhow::anyhow!("{}: {e}", legacy.display()))?;
         }
-        ema = WorldModel::load(&args.out, &plain)?.dit;
+        ema = WorldModel::load(&args.out, &plain)?.into_dit();
         step = state.step;
         eprintln!(
             "resuming {} at step {step} ({})",
@@ -507,7 +507,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         model
             .load_from(&mut SafetensorsStore::from_file(&path))
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        ema = WorldModel::load(dir, &plain)?.dit;
+        ema = WorldModel::load(dir, &plain)?.into_dit();
         eprintln!("fine-tuning from {}", dir.display());
     } else {
         ema = ema_update(ema, &model.valid(), 0.0);

@@ -20,9 +20,15 @@ pub fn silu_in_place(values: &mut [f32]) {
 pub fn gelu_in_place(values: &mut [f32]) {
     values.par_chunks_mut(CHUNK).for_each(|c| {
         for v in c {
-            *v *= 0.5 * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
+            *v = gelu(*v);
         }
     });
+}
+
+/// The exact GELU for one value.
+#[inline]
+pub fn gelu(x: f32) -> f32 {
+    x * 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// `x·σ(x)` for one value.

@@ -1,9 +1,10 @@
-//! Rotary position embeddings over a (T, H, W) token grid: the head dimension is split into a
-//! temporal and two spatial sections, each rotating its pairs of channels by `pos · θ^(-2i/d)`
-//! of its own axis. Pairs are adjacent channels `(2j, 2j + 1)`, so one reshape rotates every
-//! section at once.
+//! Rotary position embeddings over a (T, H, W) token grid on burn tensors (differentiable, for
+//! training and other devices); the tables come from `wmunit_kernels::rope`. Pairs are adjacent
+//! channels `(2j, 2j + 1)`, so one reshape rotates every section at once.
 
 use burn::tensor::{Device, Tensor, TensorData};
+
+pub use wmunit_kernels::rope::sections;
 
 /// cos/sin tables `[S, head_dim]` for tokens in (t, h, w) row-major order.
 #[derive(Debug, Clone)]
@@ -12,45 +13,10 @@ pub struct Rope {
     sin: Tensor<2>,
 }
 
-/// Channel widths of the (t, h, w) sections of a head of width `head_dim` (each even).
-pub fn sections(head_dim: usize) -> [usize; 3] {
-    let s = (head_dim / 3) & !1;
-    [head_dim - 2 * s, s, s]
-}
-
 impl Rope {
     pub fn grid(grid: [usize; 3], head_dim: usize, theta: f64, device: &Device) -> Rope {
-        assert!(
-            head_dim.is_multiple_of(2),
-            "RoPE needs an even head width, got {head_dim}"
-        );
-        let secs = sections(head_dim);
-        // Per channel pair: its axis and its frequency.
-        let mut pairs = Vec::with_capacity(head_dim / 2);
-        for (axis, &width) in secs.iter().enumerate() {
-            for i in 0..width / 2 {
-                pairs.push((axis, theta.powf(-2.0 * i as f64 / width as f64)));
-            }
-        }
-        let [t, h, w] = grid;
-        let n = t * h * w;
-        let (mut cos, mut sin) = (
-            Vec::with_capacity(n * head_dim),
-            Vec::with_capacity(n * head_dim),
-        );
-        for ti in 0..t {
-            for hi in 0..h {
-                for wi in 0..w {
-                    let pos = [ti, hi, wi];
-                    for &(axis, freq) in &pairs {
-                        let a = pos[axis] as f64 * freq;
-                        let (s, c) = a.sin_cos();
-                        cos.extend([c as f32, c as f32]);
-                        sin.extend([s as f32, s as f32]);
-                    }
-                }
-            }
-        }
+        let (cos, sin) = wmunit_kernels::rope::tables(grid, head_dim, theta);
+        let n = grid.iter().product::<usize>();
         let table = |v: Vec<f32>| Tensor::from_data(TensorData::new(v, [n, head_dim]), device);
         Rope {
             cos: table(cos),

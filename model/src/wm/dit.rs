@@ -44,8 +44,10 @@ fn theta() -> f64 {
     10_000.0
 }
 
-/// Width of the sinusoidal time features.
-const TIME_FEATURES: usize = 256;
+pub use wmunit_kernels::dit::TIME_FEATURES;
+
+/// The layer norms' ε.
+pub const NORM_EPS: f64 = 1e-6;
 
 #[derive(Module, Debug)]
 pub struct Mlp {
@@ -110,7 +112,7 @@ fn zero_linear(i: usize, o: usize, device: &Device) -> Linear {
 }
 
 fn norm(d: usize, device: &Device) -> LayerNorm {
-    LayerNormConfig::new(d).with_epsilon(1e-6).init(device)
+    LayerNormConfig::new(d).with_epsilon(NORM_EPS).init(device)
 }
 
 impl DitConfig {
@@ -178,9 +180,7 @@ impl DitConfig {
 /// `[N]` times → `[N, 256]` sinusoidal features of `1000·τ` (cos half, then sin half).
 fn time_features(tau: Tensor<1>) -> Tensor<2> {
     let half = TIME_FEATURES / 2;
-    let freqs: Vec<f32> = (0..half)
-        .map(|i| (-(10_000f64.ln()) * i as f64 / half as f64).exp() as f32)
-        .collect();
+    let freqs = wmunit_kernels::dit::time_frequencies(half);
     let freqs = Tensor::<2>::from_data(TensorData::new(freqs, [1, half]), &tau.device());
     let args = tau.unsqueeze_dim::<2>(1) * 1000.0 * freqs;
     Tensor::cat(vec![args.clone().cos(), args.sin()], 1)

@@ -5,6 +5,7 @@
 pub mod autoencoder;
 pub mod condition;
 pub mod dit;
+pub mod dit_cpu;
 pub mod error;
 pub mod flow;
 pub mod frames;

@@ -22,7 +22,10 @@ use wmunit_data::{Normalizer, Registry, UNIFIED_DIM};
 
 use super::autoencoder::Autoencoder;
 use super::condition::CondMode;
-use super::dit::{Dit, DitConfig};
+use wmunit_kernels::dit::CpuDit;
+
+use super::dit::{Dit, DitCondition, DitConfig};
+use super::dit_cpu;
 use super::error::WmError;
 use super::flow::TimeSampling;
 use super::sampler::SamplerConfig;
@@ -122,7 +125,9 @@ pub struct ActionEncoding {
 
 pub struct WorldModel {
     pub config: WmConfig,
-    pub dit: Dit,
+    /// Private so that it cannot change behind `dit_kernel`, its copy for the CPU kernel.
+    dit: Dit,
+    dit_kernel: Option<CpuDit>,
     pub autoencoder: Autoencoder,
     pub tokenizer: Option<UnitTokenizer>,
     pub normalizers: Vec<Normalizer>,
@@ -242,8 +247,10 @@ impl WorldModel {
             backend: backend_name(device).into(),
             device: format!("{device:?}"),
         };
+        let dit_kernel = dit.cpu_kernel();
         Ok(WorldModel {
             config,
+            dit_kernel,
             dit,
             autoencoder,
             tokenizer,
@@ -284,6 +291,31 @@ impl WorldModel {
         };
         let normalizers: Vec<Normalizer> = read_json(&dir.join(NORMALIZERS_FILE))?;
         WorldModel::new(config, dit, autoencoder, tokenizer, normalizers, device)
+    }
+
+    pub fn dit(&self) -> &Dit {
+        &self.dit
+    }
+
+    pub fn into_dit(self) -> Dit {
+        self.dit
+    }
+
+    /// Whether the DiT runs on the fused CPU kernel (plain CPU device, f32) rather than burn's
+    /// operations.
+    pub fn dit_on_cpu_kernel(&self) -> bool {
+        self.dit_kernel.is_some()
+    }
+
+    /// The DiT's velocity for latents `x [B, T, C, h, w]` at per-frame times `tau [B, T]`: the CPU
+    /// kernel where it was built, burn's forward otherwise (equal within float rounding).
+    pub fn dit_forward(&self, x: Tensor<5>, tau: Tensor<2>, cond: &DitCondition) -> Tensor<5> {
+        if let Some(kernel) = &self.dit_kernel
+            && let Some(v) = dit_cpu::forward(kernel, x.clone(), tau.clone(), cond)
+        {
+            return v;
+        }
+        self.dit.forward(x, tau, cond)
     }
 
     /// Writes the whole checkpoint into `dir` (each file through a temporary name).

@@ -300,7 +300,7 @@ impl WorldModel {
         let lat = self.latent_frames();
         let input = Tensor::cat(vec![x0, x], 1);
         let times = frame_times(&vec![tau; rows], lat, self.device());
-        self.dit.forward(input, times, cond).narrow(1, 1, lat)
+        self.dit_forward(input, times, cond).narrow(1, 1, lat)
     }
 
     /// Latent frames a chunk generates: `horizon / T` for the autoencoder's temporal factor `T`.

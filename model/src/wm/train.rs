@@ -88,12 +88,12 @@ mod tests {
             per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
         };
         let loss =
-            flow_matching_loss(&m.dit, latents, &cond, &[0.2, 0.9], noise).into_scalar::<f32>();
+            flow_matching_loss(m.dit(), latents, &cond, &[0.2, 0.9], noise).into_scalar::<f32>();
         assert!(loss.is_finite() && loss > 0.0, "{loss}");
 
-        let a = m.dit.patch_in.weight.val();
-        let zero = m.dit.clone().map(&mut Zero);
-        let half = ema_update(zero, &m.dit, 0.5);
+        let a = m.dit().patch_in.weight.val();
+        let zero = m.dit().clone().map(&mut Zero);
+        let half = ema_update(zero, m.dit(), 0.5);
         let got = half.patch_in.weight.val();
         let diff = (got - a * 0.5).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-7, "{diff}");

@@ -1,0 +1,234 @@
+//! The DiT on the CPU kernel (`wmunit_kernels::dit::CpuDit`): its weights read once out of the
+//! burn module, and a forward on burn tensors that runs the kernel. Built where the model is
+//! loaded for inference on the plain CPU device (`WorldModel`); training and other devices use
+//! the burn module's own forward, which stays the definition (the tests hold the two equal).
+
+use burn::module::Param;
+use burn::nn::{LayerNorm, Linear};
+use burn::tensor::{Tensor, TensorData};
+use wmunit_kernels::dit::{Block, CpuDit, Cross, Dims, Input, Mlp as CpuMlp};
+use wmunit_kernels::is_cpu;
+use wmunit_kernels::layer_norm::LayerNorm as CpuLayerNorm;
+use wmunit_kernels::linear::Linear as CpuLinear;
+
+use super::dit::{Dit, DitCondition, Mlp, NORM_EPS};
+
+fn values<const D: usize>(p: &Param<Tensor<D>>) -> Option<Vec<f32>> {
+    p.val().into_data().try_into_vec::<f32>().ok()
+}
+
+fn linear(l: &Linear) -> Option<CpuLinear> {
+    let [i, o] = l.weight.dims();
+    let bias = match &l.bias {
+        Some(b) => Some(values(b)?),
+        None => None,
+    };
+    Some(CpuLinear::new(values(&l.weight)?, bias, i, o))
+}
+
+fn norm(n: &LayerNorm) -> Option<CpuLayerNorm> {
+    let beta = match &n.beta {
+        Some(b) => Some(values(b)?),
+        None => None,
+    };
+    Some(CpuLayerNorm::new(values(&n.gamma)?, beta, NORM_EPS))
+}
+
+fn mlp(m: &Mlp) -> Option<CpuMlp> {
+    Some(CpuMlp {
+        fc1: linear(&m.fc1)?,
+        fc2: linear(&m.fc2)?,
+    })
+}
+
+/// `Option<T>` of a part that may be absent, `None` when it is present but unreadable.
+fn optional<T, U>(part: &Option<T>, f: impl Fn(&T) -> Option<U>) -> Option<Option<U>> {
+    match part {
+        Some(p) => f(p).map(Some),
+        None => Some(None),
+    }
+}
+
+impl Dit {
+    /// The weights for the CPU kernel: `None` off the plain CPU device (or on an autodiff one),
+    /// or when the weights are not f32.
+    pub fn cpu_kernel(&self) -> Option<CpuDit> {
+        let device = self.patch_in.weight.device();
+        if device.is_autodiff() || !is_cpu(&device) {
+            return None;
+        }
+        let cfg = &self.config;
+        let mut blocks = Vec::with_capacity(self.blocks.len());
+        for b in &self.blocks {
+            let cross = match (&b.norm_cross, &b.cross) {
+                (Some(n), Some(a)) => Some(Cross {
+                    norm: norm(n)?,
+                    q: linear(&a.q)?,
+                    kv: CpuLinear::concat(&[linear(&a.k)?, linear(&a.v)?]),
+                    out: linear(&a.out)?,
+                }),
+                _ => None,
+            };
+            blocks.push(Block {
+                norm1: norm(&b.norm1)?,
+                qkv: CpuLinear::concat(&[
+                    linear(&b.attn.q)?,
+                    linear(&b.attn.k)?,
+                    linear(&b.attn.v)?,
+                ]),
+                attn_out: linear(&b.attn.out)?,
+                cross,
+                norm2: norm(&b.norm2)?,
+                fc1: linear(&b.mlp.fc1)?,
+                fc2: linear(&b.mlp.fc2)?,
+                modulation: linear(&b.modulation)?,
+            });
+        }
+        Some(CpuDit {
+            dims: Dims {
+                latent_channels: cfg.latent_channels,
+                patch: cfg.patch,
+                heads: cfg.heads,
+                rope_theta: cfg.rope_theta,
+            },
+            patch_in: linear(&self.patch_in)?,
+            time_embed: mlp(&self.time_embed)?,
+            frame_embed: optional(&self.frame_embed, mlp)?,
+            context_embed: optional(&self.context_embed, mlp)?,
+            blocks,
+            norm_out: norm(&self.norm_out)?,
+            modulation_out: linear(&self.modulation_out)?,
+            patch_out: linear(&self.patch_out)?,
+        })
+    }
+}
+
+/// [`Dit::forward`] on the kernel: `x [B, T, C, h, w]`, `tau [B, T]` → the velocity. `None` when a
+/// tensor cannot be read as f32 (the caller then uses the burn forward).
+pub fn forward(
+    kernel: &CpuDit,
+    x: Tensor<5>,
+    tau: Tensor<2>,
+    cond: &DitCondition,
+) -> Option<Tensor<5>> {
+    let shape = x.dims();
+    let [b, t, _, h, w] = shape;
+    let read = |x: Tensor<3>| x.into_data().try_into_vec::<f32>().ok();
+    let context = match &cond.context {
+        Some(c) => Some(read(c.clone())?),
+        None => None,
+    };
+    let per_frame = match &cond.per_frame {
+        Some(f) => Some(read(f.clone())?),
+        None => None,
+    };
+    let device = x.device();
+    let latents = x.into_data().try_into_vec::<f32>().ok()?;
+    let times = tau.into_data().try_into_vec::<f32>().ok()?;
+    let out = kernel.forward(&Input {
+        latents: &latents,
+        times: &times,
+        context: context.as_deref(),
+        per_frame: per_frame.as_deref(),
+        shape: [b, t, h, w],
+    });
+    Some(Tensor::from_data(TensorData::new(out, shape), &device))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wm::DitConfig;
+    use burn::nn::LinearConfig;
+    use burn::tensor::{Device, Distribution};
+
+    /// A DiT whose zero-initialised layers are re-drawn, so every path reaches the output.
+    fn drawn(cfg: &DitConfig, device: &Device) -> Dit {
+        let mut dit = cfg.init(device);
+        let d = cfg.hidden;
+        dit.patch_out = LinearConfig::new(d, cfg.patch_dim()).init(device);
+        dit.modulation_out = LinearConfig::new(d, 2 * d).init(device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(d, 6 * d).init(device);
+        }
+        dit
+    }
+
+    /// The kernel equals burn's forward for both condition kinds, and gives the same bits on 1, 2
+    /// and 3 threads: with 54 token rows of 18 per sample, 2 and 3 threads split samples.
+    #[test]
+    fn equals_burns_forward() {
+        let device = Device::flex();
+        for (context_dim, frame_cond_dim) in [(6, 0), (0, 5), (6, 5)] {
+            let cfg = DitConfig {
+                latent_channels: 4,
+                patch: 2,
+                hidden: 48,
+                depth: 2,
+                heads: 4,
+                mlp_ratio: 3,
+                context_dim,
+                frame_cond_dim,
+                rope_theta: 10_000.0,
+            };
+            let dit = drawn(&cfg, &device);
+            let kernel = dit.cpu_kernel().expect("plain CPU device");
+            let (b, t) = (3, 3);
+            let x = Tensor::<5>::random([b, t, 4, 4, 6], Distribution::Normal(0.0, 1.0), &device);
+            let tau = Tensor::<2>::random([b, t], Distribution::Uniform(0.0, 1.0), &device);
+            let cond = DitCondition {
+                context: (context_dim > 0).then(|| {
+                    Tensor::random([b, 5, context_dim], Distribution::Normal(0.0, 1.0), &device)
+                }),
+                per_frame: (frame_cond_dim > 0).then(|| {
+                    Tensor::random(
+                        [b, t, frame_cond_dim],
+                        Distribution::Normal(0.0, 1.0),
+                        &device,
+                    )
+                }),
+            };
+            let want = dit.forward(x.clone(), tau.clone(), &cond);
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("a thread pool");
+                pool.install(|| forward(&kernel, x.clone(), tau.clone(), &cond))
+                    .expect("f32 tensors")
+            };
+            let got = on(2);
+            for threads in [1, 3] {
+                assert_eq!(
+                    on(threads).into_data(),
+                    got.clone().into_data(),
+                    "{threads} threads"
+                );
+            }
+            let scale = want.clone().abs().max().into_scalar::<f32>();
+            let diff = (got - want).abs().max().into_scalar::<f32>();
+            assert!(scale > 0.1, "the output is not trivially zero: {scale}");
+            assert!(
+                diff < 1e-4 * scale.max(1.0),
+                "context {context_dim}, per-frame {frame_cond_dim}: max |Δ| {diff} of {scale}"
+            );
+        }
+    }
+
+    #[test]
+    fn no_kernel_on_an_autodiff_device() {
+        let cfg = DitConfig {
+            latent_channels: 4,
+            patch: 2,
+            hidden: 8,
+            depth: 1,
+            heads: 2,
+            mlp_ratio: 2,
+            context_dim: 0,
+            frame_cond_dim: 0,
+            rope_theta: 10_000.0,
+        };
+        assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
+        assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());
+    }
+}
