@@ -274,13 +274,20 @@ impl WorldModel {
             }
         };
         let latents = sampler.sample(noise, velocity);
-        let decoded = self
-            .autoencoder
-            .decode_frames(latents.reshape([n * lat, c, lh, lw]));
-        let frames = tensor_to_frames(decoded)?;
-        let chunked: Vec<Vec<Frame>> = frames.chunks_exact(hz).map(<[Frame]>::to_vec).collect();
-        let last: Vec<&Frame> = chunked.iter().filter_map(|f| f.last()).collect();
-        let next = self.encode_latents(&last)?;
+        // The autoencoder runs rollout by rollout: on the CPU, decoding 8 rollouts' latents in
+        // one batch took 1.7× as long as decoding them one by one (the activations outgrow the
+        // caches), while the DiT above gains from the batch.
+        let mut chunked: Vec<Vec<Frame>> = Vec::with_capacity(n);
+        let mut next = Vec::with_capacity(n);
+        for i in 0..n {
+            let z = latents.clone().narrow(0, i, 1).reshape([lat, c, lh, lw]);
+            let frames = tensor_to_frames(self.autoencoder.decode_frames(z))?;
+            let last = frames
+                .last()
+                .ok_or_else(|| WmError::Internal("a chunk decoded to no frame".into()))?;
+            next.extend(self.encode_latents(&[last])?);
+            chunked.push(frames);
+        }
         for (r, z) in group.iter_mut().zip(next) {
             r.latent = z;
             r.done += 1;
