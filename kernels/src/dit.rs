@@ -10,8 +10,8 @@
 //! ```
 //!
 //! Attention needs every key of a sample, so the only synchronisation is between the passes.
-//! Every product is a single-threaded GEMM over one core's rows (so the parallel regions are two
-//! per block, not one per product), q/k/v are one product, and the modulations of all blocks and
+//! Every product is a single-threaded tiled product (`linear.rs`) over one core's rows (so the
+//! parallel regions are two per block, not one per product), q/k/v are one product, and the modulations of all blocks and
 //! the cross-attention keys are computed once per forward. burn's CPU backend spent about two
 //! thirds of the forward outside its GEMMs (docs/RESULTS.md, Speed).
 
