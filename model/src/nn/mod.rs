@@ -3,7 +3,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
-mod cpu;
+pub(crate) mod cpu;
 pub mod dropout;
 pub mod group_norm;
 pub mod mformer;

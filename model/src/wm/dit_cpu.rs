@@ -7,11 +7,11 @@ use burn::module::Param;
 use burn::nn::{LayerNorm, Linear};
 use burn::tensor::{Tensor, TensorData};
 use wmunit_kernels::dit::{Block, CpuDit, Cross, Dims, Input, Mlp as CpuMlp};
-use wmunit_kernels::is_cpu;
 use wmunit_kernels::layer_norm::LayerNorm as CpuLayerNorm;
 use wmunit_kernels::linear::Linear as CpuLinear;
 
 use super::dit::{Dit, DitCondition, Mlp, NORM_EPS};
+use crate::nn::cpu::takes_kernels;
 
 fn values<const D: usize>(p: &Param<Tensor<D>>) -> Option<Vec<f32>> {
     p.val().into_data().try_into_vec::<f32>().ok()
@@ -19,18 +19,12 @@ fn values<const D: usize>(p: &Param<Tensor<D>>) -> Option<Vec<f32>> {
 
 fn linear(l: &Linear) -> Option<CpuLinear> {
     let [i, o] = l.weight.dims();
-    let bias = match &l.bias {
-        Some(b) => Some(values(b)?),
-        None => None,
-    };
+    let bias = optional(&l.bias, values)?;
     Some(CpuLinear::new(values(&l.weight)?, bias, i, o))
 }
 
 fn norm(n: &LayerNorm) -> Option<CpuLayerNorm> {
-    let beta = match &n.beta {
-        Some(b) => Some(values(b)?),
-        None => None,
-    };
+    let beta = optional(&n.beta, values)?;
     Some(CpuLayerNorm::new(values(&n.gamma)?, beta, NORM_EPS))
 }
 
@@ -53,8 +47,7 @@ impl Dit {
     /// The weights for the CPU kernel: `None` off the plain CPU device (or on an autodiff one),
     /// or when the weights are not f32.
     pub fn cpu_kernel(&self) -> Option<CpuDit> {
-        let device = self.patch_in.weight.device();
-        if device.is_autodiff() || !is_cpu(&device) {
+        if !takes_kernels(&self.patch_in.weight.device()) {
             return None;
         }
         let cfg = &self.config;
@@ -113,15 +106,9 @@ pub fn forward(
 ) -> Option<Tensor<5>> {
     let shape = x.dims();
     let [b, t, _, h, w] = shape;
-    let read = |x: Tensor<3>| x.into_data().try_into_vec::<f32>().ok();
-    let context = match &cond.context {
-        Some(c) => Some(read(c.clone())?),
-        None => None,
-    };
-    let per_frame = match &cond.per_frame {
-        Some(f) => Some(read(f.clone())?),
-        None => None,
-    };
+    let read = |x: &Tensor<3>| x.clone().into_data().try_into_vec::<f32>().ok();
+    let context = optional(&cond.context, read)?;
+    let per_frame = optional(&cond.per_frame, read)?;
     let device = x.device();
     let latents = x.into_data().try_into_vec::<f32>().ok()?;
     let times = tau.into_data().try_into_vec::<f32>().ok()?;
