@@ -25,6 +25,8 @@ pub enum BenchCommand {
     Serve(crate::bench_serve::ServeBenchArgs),
     /// World-model rollout speed on the CPU backend (and quality against sampler steps).
     Rollout(crate::bench_rollout::RolloutBenchArgs),
+    /// The autoencoder: decode and encode cost in a rollout, training throughput.
+    Autoencoder(crate::bench_autoencoder::AutoencoderBenchArgs),
     /// UniT `encode_actions` at the official size, next to the official PyTorch tokenizer.
     Tokenizer(crate::bench_tokenizer::TokenizerBenchArgs),
 }
@@ -59,7 +61,7 @@ struct Row {
     target: f64,
 }
 
-fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
+pub(crate) fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
     f(); // warm-up
     let mut times: Vec<f64> = (0..repeats.max(1))
         .map(|_| {
@@ -171,6 +173,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Serve(args) => return crate::bench_serve::run(args),
         BenchCommand::Tokenizer(args) => return crate::bench_tokenizer::run(args),
         BenchCommand::Rollout(args) => return crate::bench_rollout::run(args),
+        BenchCommand::Autoencoder(args) => return crate::bench_autoencoder::run(args),
     };
     let (a, b) = frames();
     let device = wmunit_metrics::default_device();

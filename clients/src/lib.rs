@@ -2,7 +2,10 @@
 //! parses and dispatches, so tests can run the real commands in-process.
 
 mod alignment;
+mod autoencoder;
+mod autoencoder_eval;
 mod bench;
+mod bench_autoencoder;
 mod bench_rollout;
 mod bench_serve;
 mod bench_tabletop;
@@ -10,6 +13,7 @@ mod bench_tokenizer;
 mod data;
 mod demo;
 mod device;
+mod effector_position;
 mod eval;
 mod eval_server;
 mod generator;
@@ -18,6 +22,7 @@ mod remote;
 mod resume;
 mod rollout;
 mod serve;
+mod tabletop_truth;
 mod tokenizer;
 mod tokenizer_report;
 mod train;
@@ -43,6 +48,9 @@ struct Cli {
 enum Command {
     /// Score predicted videos against reference videos (PSNR, SSIM, LPIPS, FVD, flow EPE).
     Eval(eval::EvalArgs),
+    /// The video autoencoder: reconstruct a video, score reconstructions of held-out episodes.
+    #[command(subcommand)]
+    Autoencoder(autoencoder::AutoencoderCommand),
     /// Datasets: generate the tabletop benchmark, inspect LeRobot datasets.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -93,6 +101,7 @@ where
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Eval(args) => eval::run(args),
+        Command::Autoencoder(cmd) => autoencoder::run(cmd),
         Command::Data(cmd) => data::run(cmd),
         Command::Tokenizer(cmd) => tokenizer::run(cmd),
         Command::Train(cmd) => train::run(cmd),

@@ -1,8 +1,12 @@
 //! `wmunit train autoencoder`: the world model's video autoencoder on the frames of LeRobot
-//! datasets, with held-out reconstruction PSNR/SSIM (the metrics crate) at every checkpoint.
-//! With `--temporal-factor T > 1` a batch is groups of `T` consecutive frames, plus a quarter as
-//! many lone frames (how a conditioning frame is coded); `--init` starts from another
-//! autoencoder's layers, e.g. a trained per-frame one.
+//! datasets. With `--temporal-factor T > 1` a batch is groups of `T` consecutive frames, plus a
+//! quarter as many lone frames (how a conditioning frame is coded); `--init` starts from another
+//! autoencoder's layers, e.g. a trained per-frame one. `--moving-weight` weighs the loss up on
+//! the pixels of the effector and the objects (exact masks on benchmark datasets). Every
+//! checkpoint is evaluated on held-out episodes — PSNR/SSIM, the moving-region PSNR, and on
+//! benchmark datasets where the effector and the task object are found in the reconstructions
+//! — and the row appended to `training_eval.jsonl`; `--resume` continues exactly (weights,
+//! AdamW's moments, step).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -12,11 +16,15 @@ use anyhow::bail;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor, TensorData};
 use clap::Args;
+
+use crate::resume;
+use crate::tabletop_truth::{EpisodeTruth, Localisation, LocalisationSum, Tabletop};
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode};
+use wmunit_metrics::region::{self, Mask};
 use wmunit_metrics::ssim::SsimVariant;
 use wmunit_model::wm::{Autoencoder, AutoencoderConfig};
 use wmunit_video::Frame;
@@ -30,6 +38,7 @@ pub struct AutoencoderArgs {
     out: PathBuf,
     #[arg(long, default_value_t = 3000)]
     steps: usize,
+    /// Groups of `--temporal-factor` frames per step (frames for a per-frame model).
     #[arg(long, default_value_t = 16)]
     batch: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -40,20 +49,90 @@ pub struct AutoencoderArgs {
     save_every: usize,
     #[arg(long, default_value_t = 50)]
     log_every: usize,
-    /// Latent channels (spatial factor 8 with the default three levels).
+    /// Latent channels.
     #[arg(long, default_value_t = 8)]
     latent_channels: usize,
     /// Frames per latent frame after the first (1: every frame coded alone; 4: Cosmos-like).
     #[arg(long, default_value_t = 1)]
     temporal_factor: usize,
+    /// Pixel cell moved onto channels before the first convolution (1: none). The spatial
+    /// factor is `patch · 2^levels`.
+    #[arg(long, default_value_t = 1)]
+    patch: usize,
+    /// Channels per level, comma-separated, one 2× downsampling each; `none` for no levels
+    /// (then `--width` sets the channels).
+    #[arg(long, default_value = "32,64,128")]
+    channels: String,
+    /// Channels at the latent resolution of a model without levels.
+    #[arg(long)]
+    width: Option<usize>,
+    /// Residual blocks at the latent resolution (encoder and decoder each).
+    #[arg(long, default_value_t = 1)]
+    mid_blocks: usize,
+    /// Extra loss weight on the pixels of the effector and the objects: a pixel there weighs
+    /// `1 + this`. Benchmark datasets have exact masks; elsewhere the pixels differing from
+    /// their episode's per-pixel temporal median by more than 24 levels count.
+    #[arg(long, default_value_t = 0.0)]
+    moving_weight: f64,
     /// Start from this autoencoder's weights (its channels; new temporal layers start as a mean
     /// over the group and a copy to each frame).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Continue the run in `--out` from its last checkpoint (weights, AdamW's moments, step).
+    #[arg(long)]
+    resume: bool,
+    /// Stop with a checkpoint at this step, keeping the schedule of `--steps`; `--resume` goes on
+    /// (with another `--steps` if need be: the cosine schedule then continues at that length).
+    #[arg(long)]
+    stop_at: Option<usize>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
 }
+
+impl AutoencoderArgs {
+    fn config(&self) -> anyhow::Result<AutoencoderConfig> {
+        let channels = if self.channels.trim() == "none" {
+            Vec::new()
+        } else {
+            self.channels
+                .split(',')
+                .map(|c| c.trim().parse::<usize>())
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|_| {
+                    anyhow::anyhow!(
+                        "--channels `{}`: expected comma-separated counts, e.g. 32,64,128, or `none`",
+                        self.channels
+                    )
+                })?
+        };
+        let config = AutoencoderConfig {
+            channels,
+            latent_channels: self.latent_channels,
+            temporal_factor: self.temporal_factor,
+            patch: self.patch,
+            mid_blocks: self.mid_blocks,
+            width: self.width,
+            ..AutoencoderConfig::default()
+        };
+        config.validate().map_err(|e| {
+            anyhow::anyhow!(
+                "--channels/--width/--patch/--mid-blocks/--temporal-factor/--latent-channels: {e}"
+            )
+        })?;
+        Ok(config)
+    }
+}
+
+/// Where a run stands, next to its checkpoint (for `--resume`).
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    steps: usize,
+    seed: u64,
+}
+
+const STATE_FILE: &str = "train_state.json";
 
 #[derive(Debug, Serialize, Deserialize)]
 pub struct AutoencoderReport {
@@ -65,10 +144,17 @@ pub struct AutoencoderReport {
     /// Held-out frames coded in groups of `temporal_factor` (PSNR capped at 100 dB per frame).
     pub psnr_db: f64,
     pub ssim: f64,
+    /// PSNR over the pixels that move (differ from their episode's temporal median by more than
+    /// 24 levels), pooled per episode, mean over episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moving_psnr_db: Option<f64>,
     /// With `temporal_factor > 1`: the groups' first frames coded alone (conditioning frames),
     /// scored against each of their decoded copies.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub single_frame_psnr_db: Option<f64>,
+    /// Tabletop datasets: the effector and task-object locators on the reconstructions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tabletop: Option<Localisation>,
     pub latent_std: f64,
 }
 
@@ -76,10 +162,22 @@ fn one() -> usize {
     1
 }
 
-/// Held-out reconstruction of `frames`, consecutive groups of the model's temporal factor.
+/// Held-out frames for the periodic evaluation: consecutive groups of the model's temporal
+/// factor from one episode, with that episode's moving-pixel masks.
+struct EvalEpisode<'a> {
+    episode: &'a LoadedEpisode,
+    /// Indices of the scored frames, whole groups.
+    frames: Vec<usize>,
+    /// The scored frames' moving pixels: exact for benchmark datasets, else from the episode's
+    /// temporal median.
+    masks: Vec<Mask>,
+    truth: Option<EpisodeTruth>,
+}
+
+/// Held-out reconstruction of the evaluation groups.
 fn evaluate(
     model: &Autoencoder,
-    frames: &[&Frame],
+    episodes: &[EvalEpisode],
     device: &Device,
     step: usize,
 ) -> anyhow::Result<AutoencoderReport> {
@@ -90,40 +188,116 @@ fn evaluate(
             wmunit_metrics::ssim::ssim_frame(a, b, SsimVariant::Gaussian)?,
         ))
     };
-    let (mut psnr, mut ssim, mut single) = (0.0, 0.0, 0.0);
+    let (mut psnr, mut ssim, mut single, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let (mut moving, mut moving_episodes) = (0.0, 0usize);
     let mut sq = 0.0;
     let mut latents = 0.0;
-    for chunk in frames.chunks(16 * g) {
-        let z = model.encode_groups(frames_to_tensor(chunk, device));
-        let [n, ..] = z.dims();
-        sq += f64::from(z.clone().square().mean().into_scalar::<f32>()) * n as f64;
-        latents += n as f64;
-        let r = tensor_to_frames(model.decode_frames(z))?;
-        for (a, b) in chunk.iter().zip(&r) {
+    let mut localisation = LocalisationSum::default();
+    for ep in episodes {
+        let frames: Vec<&Frame> = ep.frames.iter().map(|&i| &ep.episode.frames[i]).collect();
+        let mut recon: Vec<Frame> = Vec::with_capacity(frames.len());
+        for chunk in frames.chunks(16 * g) {
+            let z = model.encode_groups(frames_to_tensor(chunk, device));
+            let [zn, ..] = z.dims();
+            sq += f64::from(z.clone().square().mean().into_scalar::<f32>()) * zn as f64;
+            latents += zn as f64;
+            recon.extend(tensor_to_frames(model.decode_frames(z))?);
+            if g > 1 {
+                let firsts: Vec<&Frame> = chunk.iter().step_by(g).copied().collect();
+                let r = tensor_to_frames(
+                    model.decode_frames(model.encode_frames(frames_to_tensor(&firsts, device))),
+                )?;
+                for (i, b) in r.iter().enumerate() {
+                    single += score(firsts[i / g], b)?.0;
+                }
+            }
+        }
+        let (mut sse, mut values) = (0u64, 0u64);
+        for ((a, b), mask) in frames.iter().zip(&recon).zip(&ep.masks) {
             let (p, s) = score(a, b)?;
             psnr += p;
             ssim += s;
+            n += 1;
+            let (e, v) = region::masked_sse(a, b, mask);
+            sse += e;
+            values += v;
         }
-        if g > 1 {
-            let firsts: Vec<&Frame> = chunk.iter().step_by(g).copied().collect();
-            let r = tensor_to_frames(
-                model.decode_frames(model.encode_frames(frames_to_tensor(&firsts, device))),
-            )?;
-            for (i, b) in r.iter().enumerate() {
-                single += score(firsts[i / g], b)?.0;
-            }
+        if values > 0 {
+            moving += region::psnr_from_sse(sse, values).min(100.0);
+            moving_episodes += 1;
+        }
+        if let Some(t) = &ep.truth {
+            localisation.add(t, &ep.frames, &recon, &frames);
         }
     }
-    let n = frames.len() as f64;
+    let nf = n.max(1) as f64;
     Ok(AutoencoderReport {
         step,
         temporal_factor: g,
-        heldout_frames: frames.len(),
-        psnr_db: psnr / n,
-        ssim: ssim / n,
-        single_frame_psnr_db: (g > 1).then(|| single / n),
-        latent_std: (sq / latents).sqrt(),
+        heldout_frames: n,
+        psnr_db: psnr / nf,
+        ssim: ssim / nf,
+        moving_psnr_db: (moving_episodes > 0).then(|| moving / moving_episodes as f64),
+        single_frame_psnr_db: (g > 1).then(|| single / nf),
+        tabletop: episodes
+            .iter()
+            .any(|e| e.truth.is_some())
+            .then(|| localisation.finish()),
+        latent_std: (sq / latents.max(1.0)).sqrt(),
     })
+}
+
+/// Where an episode's moving pixels are, for the loss weights.
+enum MovingPixels {
+    /// The benchmark's exact masks (effector and objects), one per frame.
+    Exact(Vec<Mask>),
+    /// The episode's per-pixel temporal median: a pixel moves where it differs by more than
+    /// `region::MOVING_THRESHOLD` levels.
+    Median(Frame),
+}
+
+impl MovingPixels {
+    fn of(episode: &LoadedEpisode, tabletop: Option<&Tabletop>) -> anyhow::Result<MovingPixels> {
+        Ok(match tabletop {
+            Some(t) => {
+                let truth = t.truth(episode.episode.index, &episode.episode.state)?;
+                MovingPixels::Exact((0..episode.len()).map(|i| truth.moving_mask(i)).collect())
+            }
+            None => MovingPixels::Median(region::temporal_median(&episode.frames)),
+        })
+    }
+
+    fn moving(&self, frame: &Frame, index: usize, pixel: usize) -> bool {
+        match self {
+            MovingPixels::Exact(masks) => masks[index].bits[pixel],
+            MovingPixels::Median(median) => {
+                let (p, q) = (
+                    &frame.as_raw()[3 * pixel..][..3],
+                    &median.as_raw()[3 * pixel..][..3],
+                );
+                (0..3).any(|c| p[c].abs_diff(q[c]) > region::MOVING_THRESHOLD)
+            }
+        }
+    }
+}
+
+/// The loss weights of the sampled frames (`(frame, its index, its episode's moving pixels)`):
+/// 1 + `extra` on the moving pixels, 1 elsewhere, as `[N, 1, H, W]`.
+fn moving_weights(
+    frames: &[(&Frame, usize, &MovingPixels)],
+    extra: f32,
+    device: &Device,
+) -> Tensor<4> {
+    let (w, h) = frames.first().map_or((0, 0), |f| f.0.dimensions());
+    let n = (w * h) as usize;
+    let mut v = Vec::with_capacity(frames.len() * n);
+    for &(f, i, m) in frames {
+        v.extend((0..n).map(|p| if m.moving(f, i, p) { 1.0 + extra } else { 1.0 }));
+    }
+    Tensor::from_data(
+        TensorData::new(v, [frames.len(), 1, h as usize, w as usize]),
+        device,
+    )
 }
 
 pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
@@ -131,16 +305,20 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
         bail!("--batch and --steps must be positive");
     }
     let mut train: Vec<LoadedEpisode> = Vec::new();
-    let mut heldout: Vec<LoadedEpisode> = Vec::new();
-    for path in &args.data {
+    let mut train_dataset: Vec<usize> = Vec::new();
+    let mut heldout: Vec<(LoadedEpisode, usize)> = Vec::new();
+    let mut tabletops = Vec::new();
+    for (d, path) in args.data.iter().enumerate() {
         let ds = LeRobotDataset::open(path)?;
+        tabletops.push(Tabletop::open(path)?);
         let n = ds.len();
         let hold = (n / 20).max(1).min(n.saturating_sub(1));
         for (i, ep) in LoadedEpisode::load_all(&ds)?.into_iter().enumerate() {
             if i >= n - hold {
-                heldout.push(ep)
+                heldout.push((ep, d))
             } else {
-                train.push(ep)
+                train.push(ep);
+                train_dataset.push(d);
             }
         }
     }
@@ -150,120 +328,234 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
     let size = train[0].frames[0].dimensions();
     let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
-    let g = args.temporal_factor;
-    let mut config = AutoencoderConfig {
-        latent_channels: args.latent_channels,
-        temporal_factor: g,
-        ..AutoencoderConfig::default()
+    let resuming = args.resume && args.out.join(STATE_FILE).is_file();
+    let mut config = if resuming {
+        Autoencoder::load(&args.out, &plain)?.config
+    } else {
+        args.config()?
     };
-    if let Some(dir) = &args.init {
+    if let Some(dir) = args.init.as_ref().filter(|_| !resuming) {
         let source = Autoencoder::load(dir, &plain)?;
-        config.channels = source.config.channels;
-        config.latent_channels = source.config.latent_channels;
+        let t = config.temporal_factor;
+        config = AutoencoderConfig {
+            temporal_factor: t,
+            ..source.config
+        };
     }
-    config
-        .validate()
-        .map_err(|e| anyhow::anyhow!("--temporal-factor/--latent-channels: {e}"))?;
+    let g = config.temporal_factor;
     if train.iter().all(|e| e.len() < g) {
         bail!("no training episode has {g} frames (--temporal-factor)");
     }
-    if !(size.0 as usize).is_multiple_of(config.spatial_factor())
-        || !(size.1 as usize).is_multiple_of(config.spatial_factor())
-    {
-        bail!(
-            "frames of {}x{} are not divisible by the autoencoder's factor {}",
-            size.0,
-            size.1,
-            config.spatial_factor()
-        );
-    }
-    let mut model = match &args.init {
-        Some(dir) => {
-            eprintln!("starting from {}", dir.display());
-            Autoencoder::load_trunk(dir, &config, &device)?
-        }
-        None => config.init(&device),
-    }
-    .train();
+    config
+        .init(&plain)
+        .check_frame_size(size.0 as usize, size.1 as usize, 3)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.data[0].display()))?;
     let mut optim = AdamWConfig::new()
         .with_weight_decay(1e-5)
         .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
         .init();
-    // 256 held-out frames: every 4th frame, or for `T > 1` every other group of `T`.
-    let eval_frames: Vec<&Frame> = if g == 1 {
-        heldout
-            .iter()
-            .flat_map(|e| e.frames.iter().step_by(4))
-            .take(256)
-            .collect()
+    let mut first_step = 1;
+    let mut model = if resuming {
+        let state: TrainState =
+            serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
+        if state.seed != args.seed {
+            bail!(
+                "{} was started with --seed {}; resume with the same",
+                args.out.display(),
+                state.seed
+            );
+        }
+        if state.step >= args.steps {
+            bail!(
+                "{} is at step {}: --steps {} leaves nothing to train",
+                args.out.display(),
+                state.step,
+                args.steps
+            );
+        }
+        if state.steps != args.steps {
+            eprintln!(
+                "the run was planned for {} steps: the cosine schedule goes on at {} steps",
+                state.steps, args.steps
+            );
+        }
+        let mut model = Autoencoder::load(&args.out, &device)?;
+        let restored;
+        (optim, restored) = resume::restore(&args.out, &mut model, optim)?;
+        first_step = state.step + 1;
+        eprintln!(
+            "resuming {} at step {} ({})",
+            args.out.display(),
+            state.step,
+            restored.describe()
+        );
+        model
     } else {
-        heldout
+        match &args.init {
+            Some(dir) => {
+                eprintln!("starting from {}", dir.display());
+                Autoencoder::load_trunk(dir, &config, &device)?
+            }
+            None => config.init(&device),
+        }
+    }
+    .train();
+    eprintln!(
+        "autoencoder: {} parameters, spatial factor {}, temporal factor {g}, {} latent channels",
+        model.num_params(),
+        config.spatial_factor(),
+        config.latent_channels
+    );
+    // Where each training episode's pixels move: exact for benchmark datasets.
+    let moving: Vec<MovingPixels> = if args.moving_weight > 0.0 {
+        train
             .iter()
-            .flat_map(|e| e.frames.chunks_exact(g).step_by(2).flatten())
-            .take(256 / g * g)
-            .collect()
+            .zip(&train_dataset)
+            .map(|(e, &d)| MovingPixels::of(e, tabletops[d].as_ref()))
+            .collect::<anyhow::Result<_>>()?
+    } else {
+        Vec::new()
     };
-    if eval_frames.is_empty() {
+    // 256 held-out frames: every other group of `T` (every 4th frame for a per-frame model),
+    // spread over the held-out episodes.
+    let per_episode = (256 / heldout.len().max(1)).max(g) / g * g;
+    let eval_episodes: Vec<EvalEpisode> = heldout
+        .iter()
+        .map(|(ep, d)| -> anyhow::Result<EvalEpisode> {
+            let step = if g == 1 { 4 } else { 2 * g };
+            let frames: Vec<usize> = (0..ep.len().saturating_sub(g - 1))
+                .step_by(step)
+                .flat_map(|s| s..s + g)
+                .take(per_episode)
+                .collect();
+            let truth = match &tabletops[*d] {
+                Some(t) => Some(t.truth(ep.episode.index, &ep.episode.state)?),
+                None => None,
+            };
+            let masks = match &truth {
+                Some(t) => frames.iter().map(|&i| t.moving_mask(i)).collect(),
+                None => {
+                    let median = region::temporal_median(&ep.frames);
+                    let all = region::moving_masks(&ep.frames, &median, region::MOVING_THRESHOLD);
+                    frames.iter().map(|&i| all[i].clone()).collect()
+                }
+            };
+            Ok(EvalEpisode {
+                episode: ep,
+                frames,
+                masks,
+                truth,
+            })
+        })
+        .filter(|e| e.as_ref().map_or(true, |e| !e.frames.is_empty()))
+        .collect::<anyhow::Result<_>>()?;
+    if eval_episodes.is_empty() {
         bail!("the held-out episodes have no group of {g} frames");
     }
     let started = Instant::now();
-    for step in 1..=args.steps {
+    let last = args.stop_at.unwrap_or(args.steps).min(args.steps);
+    for step in first_step..=last {
         let mut rng = Rng::derive(args.seed, "autoencoder-batch", step as u64);
         // `batch` groups of `g` consecutive frames (for g = 1, `batch` random frames).
         let mut frames: Vec<&Frame> = Vec::with_capacity(args.batch * g);
+        let mut where_moving: Vec<(&Frame, usize, &MovingPixels)> = Vec::new();
         while frames.len() < args.batch * g {
-            let ep = &train[rng.below(train.len())];
+            let e = rng.below(train.len());
+            let ep = &train[e];
             if ep.len() >= g {
                 let start = rng.below(ep.len() + 1 - g);
                 frames.extend(&ep.frames[start..start + g]);
+                if let Some(m) = moving.get(e) {
+                    where_moving.extend((start..start + g).map(|i| (&ep.frames[i], i, m)));
+                }
             }
         }
-        let mut loss = model.reconstruction_loss(frames_to_tensor(&frames, &device));
+        let weights = |frames: &[(&Frame, usize, &MovingPixels)]| {
+            (!frames.is_empty()).then(|| moving_weights(frames, args.moving_weight as f32, &device))
+        };
+        let mut loss =
+            model.reconstruction_loss(frames_to_tensor(&frames, &device), weights(&where_moving));
         if g > 1 {
-            let lone: Vec<&Frame> = frames
+            let count = args.batch.div_ceil(4);
+            let lone: Vec<&Frame> = frames.iter().step_by(g).take(count).copied().collect();
+            let lone_moving: Vec<_> = where_moving
                 .iter()
                 .step_by(g)
-                .take(args.batch.div_ceil(4))
+                .take(count)
                 .copied()
                 .collect();
-            loss = loss + model.single_frame_loss(frames_to_tensor(&lone, &device));
+            loss = loss
+                + model.single_frame_loss(frames_to_tensor(&lone, &device), weights(&lone_moving));
         }
         let value = loss.clone().into_scalar::<f32>();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let lr =
             args.lr * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / args.steps as f64).cos());
         model = optim.step(lr, model, grads);
-        if step % args.log_every == 0 || step == args.steps {
+        if step % args.log_every == 0 || step == last {
+            let done = (step + 1 - first_step) as f64;
+            let rate = done / started.elapsed().as_secs_f64();
             eprintln!(
-                "step {step}/{}  loss {value:.5}  {:.2} steps/s",
+                "step {step}/{}  loss {value:.5}  {rate:.2} steps/s  {:.1} frames/s",
                 args.steps,
-                step as f64 / started.elapsed().as_secs_f64()
+                rate * (args.batch * g + if g > 1 { args.batch.div_ceil(4) } else { 0 }) as f64
             );
         }
-        if step % args.save_every == 0 || step == args.steps {
+        if step % args.save_every == 0 || step == last {
             let mut valid = model.valid();
-            let report = evaluate(&valid, &eval_frames, &plain, step)?;
+            let report = evaluate(&valid, &eval_episodes, &plain, step)?;
             if step == args.steps {
                 // Unit-variance latents for the diffusion model.
                 valid.config.latent_scale = 1.0 / report.latent_std.max(1e-6);
             }
             eprintln!(
-                "  held-out reconstruction: PSNR {:.2} dB, SSIM {:.4} over {} frames{}",
+                "  held-out: PSNR {:.2} dB, SSIM {:.4}, moving pixels {} over {} frames{}{}",
                 report.psnr_db,
                 report.ssim,
+                report
+                    .moving_psnr_db
+                    .map_or("-".into(), |p| format!("{p:.2} dB")),
                 report.heldout_frames,
                 report
                     .single_frame_psnr_db
                     .map(|p| format!(" (groups of {g}; a lone frame: PSNR {p:.2} dB)"))
+                    .unwrap_or_default(),
+                report
+                    .tabletop
+                    .as_ref()
+                    .map(|t| format!("; {}", t.describe()))
                     .unwrap_or_default()
             );
+            std::fs::create_dir_all(&args.out)?;
             valid.save(&args.out)?;
+            resume::save(&args.out, &model, &optim)?;
+            crate::write_atomic(
+                &args.out.join(STATE_FILE),
+                serde_json::to_string_pretty(&TrainState {
+                    step,
+                    steps: args.steps,
+                    seed: args.seed,
+                })?
+                .as_bytes(),
+            )?;
             crate::write_atomic(
                 &args.out.join("report.json"),
                 serde_json::to_string_pretty(&report)?.as_bytes(),
             )?;
+            let mut log = serde_json::to_string(&report)?;
+            log.push('\n');
+            use std::io::Write;
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(args.out.join("training_eval.jsonl"))?
+                .write_all(log.as_bytes())?;
         }
     }
-    println!("trained {}", args.out.display());
+    if last == args.steps {
+        println!("trained {}", args.out.display());
+    } else {
+        println!("stopped at step {last} of {}; --resume goes on", args.steps);
+    }
     Ok(())
 }

@@ -22,6 +22,7 @@ pub mod lpips;
 pub mod pair;
 pub mod pool;
 pub mod psnr;
+pub mod region;
 pub mod ssim;
 pub mod summary;
 pub mod tvl1;

@@ -11,6 +11,7 @@ mod dataset;
 mod generate;
 mod hand;
 mod humanoid;
+mod masks;
 mod physics;
 mod raster;
 mod render;
@@ -28,7 +29,9 @@ pub use generate::{
 };
 pub use hand::Hand;
 pub use humanoid::Arm;
+pub use masks::{FrameMasks, render_masks};
 pub use physics::{Effector, World};
+pub use render::scale;
 pub use scene::{
     COLOURS, CONTAINER_COLOURS, Container, ContainerKind, Direction, Object, Scene, Shape, Task,
     Texture,

@@ -65,6 +65,7 @@ pub mod sdf {
 pub type Rgb = [f32; 3];
 
 /// An RGB8 image being drawn on.
+#[derive(Debug, Clone)]
 pub struct Canvas {
     pub width: usize,
     pub height: usize,

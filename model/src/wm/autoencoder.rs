@@ -1,14 +1,17 @@
 //! The video autoencoder: frames to a latent grid and back, causal in time. Spatial factor
-//! `2^levels` (8× with the default three levels); temporal factor `T` (`temporal_factor`, 1 by
-//! default): a video of `1 + k·T` frames becomes `1 + k` latent frames, as in Cosmos' and Wan's
+//! `patch · 2^levels` (8× with the default three levels and no patch); temporal factor `T`
+//! (`temporal_factor`, 1 by default): a video of `1 + k·T` frames becomes `1 + k` latent frames, as in Cosmos' and Wan's
 //! causal video VAEs — the first (conditioning) frame alone, then one latent per group of `T`
 //! frames, which depends on that group only.
 //!
-//! Encoder: `conv_in → [res → down]×L → res` per frame; for `T > 1` the group's `T` feature maps,
+//! Encoder: `unshuffle(patch) → conv_in → [res → down]×L → res×mid_blocks` per frame; for `T > 1` the group's `T` feature maps,
 //! stacked on channels, go through `time_down` (a lone frame is its group repeated `T` times, the
 //! causal replicate padding of those VAEs); then `norm·SiLU → conv_out`. The decoder mirrors it:
-//! `conv_in`, `time_up` into `T` per-frame maps, then `res → [up → res]×L → norm·SiLU → conv_out`
-//! per frame. `time_down` starts as the mean over the group and `time_up` as a copy to every
+//! `conv_in`, `time_up` into `T` per-frame maps, then `res×mid_blocks → [up → res]×L → norm·SiLU →
+//! conv_out → shuffle(patch)` per frame. A patch `p > 1` moves each `p×p` pixel cell onto
+//! channels (space-to-depth) before the first convolution and back after the last, so every
+//! convolution runs at `1/p²` of the pixels with wide channels: a matmul-shaped network that
+//! trains several times faster on a CPU than one convolving full-resolution maps. `time_down` starts as the mean over the group and `time_up` as a copy to every
 //! frame, so a `T > 1` model initialised from a per-frame one (`Autoencoder::load_trunk`) starts
 //! where that model is. Frames are in [-1, 1]; latents are scaled by `latent_scale` (their std on
 //! the training data) so the diffusion model sees unit-variance latents.
@@ -35,6 +38,15 @@ pub struct AutoencoderConfig {
     /// Frames per latent frame after the first (1: every frame coded on its own).
     #[serde(default = "one_frame")]
     pub temporal_factor: usize,
+    /// Pixel cell moved onto channels at the input and back at the output (1: none).
+    #[serde(default = "one_frame")]
+    pub patch: usize,
+    /// Residual blocks at the latent resolution, in the encoder and in the decoder.
+    #[serde(default = "one_frame")]
+    pub mid_blocks: usize,
+    /// Channels at the latent resolution when there are no levels (`channels` empty).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub width: Option<usize>,
 }
 
 fn one() -> f64 {
@@ -52,6 +64,9 @@ impl Default for AutoencoderConfig {
             latent_channels: 8,
             latent_scale: 1.0,
             temporal_factor: 1,
+            patch: 1,
+            mid_blocks: 1,
+            width: None,
         }
     }
 }
@@ -61,14 +76,43 @@ pub const MAX_TEMPORAL_FACTOR: usize = 16;
 
 impl AutoencoderConfig {
     pub fn spatial_factor(&self) -> usize {
-        1 << self.channels.len()
+        self.patch << self.channels.len()
+    }
+
+    /// Channels of the first level (the input convolution's output).
+    fn first_width(&self) -> usize {
+        self.channels.first().copied().or(self.width).unwrap_or(0)
+    }
+
+    /// Channels at the latent resolution.
+    fn last_width(&self) -> usize {
+        self.channels.last().copied().or(self.width).unwrap_or(0)
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        if self.channels.is_empty() || self.channels.contains(&0) || self.latent_channels == 0 {
+        if self.channels.contains(&0) || self.latent_channels == 0 || self.last_width() == 0 {
             return Err(format!(
-                "channels {:?} and latent_channels {} must be non-empty and positive",
-                self.channels, self.latent_channels
+                "channels {:?}, width {:?} and latent_channels {} must be positive, with at \
+                 least one level or a width",
+                self.channels, self.width, self.latent_channels
+            ));
+        }
+        if self.width.is_some() && !self.channels.is_empty() {
+            return Err(format!(
+                "width {:?} is only for a model without levels; channels are {:?}",
+                self.width, self.channels
+            ));
+        }
+        if !(1..=16).contains(&self.patch) || !(1..=16).contains(&self.mid_blocks) {
+            return Err(format!(
+                "patch ({}) and mid_blocks ({}) must be 1 to 16",
+                self.patch, self.mid_blocks
+            ));
+        }
+        if self.spatial_factor() > 64 {
+            return Err(format!(
+                "spatial factor patch·2^levels = {} is above 64",
+                self.spatial_factor()
             ));
         }
         if !(1..=MAX_TEMPORAL_FACTOR).contains(&self.temporal_factor) {
@@ -129,6 +173,8 @@ pub struct Encoder {
     pub blocks: Vec<ResBlock>,
     pub downs: Vec<Conv2d>,
     pub mid: ResBlock,
+    /// Residual blocks after `mid` (`mid_blocks − 1`).
+    pub mid_extra: Vec<ResBlock>,
     /// `T·C → C` over a group's stacked feature maps (`T > 1` only).
     pub time_down: Option<Conv2d>,
     pub norm_out: GroupNorm,
@@ -141,6 +187,8 @@ pub struct Decoder {
     /// `C → T·C`: one feature map per frame of the group (`T > 1` only).
     pub time_up: Option<Conv2d>,
     pub mid: ResBlock,
+    /// Residual blocks after `mid` (`mid_blocks − 1`).
+    pub mid_extra: Vec<ResBlock>,
     pub ups: Vec<Conv2d>,
     pub blocks: Vec<ResBlock>,
     pub norm_out: GroupNorm,
@@ -182,8 +230,13 @@ impl AutoencoderConfig {
     pub fn init(&self, device: &Device) -> Autoencoder {
         let t = self.temporal_factor;
         let ch = &self.channels;
-        let last = *ch.last().unwrap_or(&32);
-        let first = *ch.first().unwrap_or(&32);
+        let (first, last) = (self.first_width(), self.last_width());
+        let pixels = 3 * self.patch * self.patch;
+        let extra = |device: &Device| {
+            (1..self.mid_blocks)
+                .map(|_| ResBlock::new(last, last, device))
+                .collect::<Vec<_>>()
+        };
         let mut blocks = Vec::new();
         let mut downs = Vec::new();
         let mut prev = first;
@@ -193,10 +246,11 @@ impl AutoencoderConfig {
             prev = c;
         }
         let encoder = Encoder {
-            conv_in: conv3(3, first, 1, device),
+            conv_in: conv3(pixels, first, 1, device),
             blocks,
             downs,
             mid: ResBlock::new(last, last, device),
+            mid_extra: extra(device),
             time_down: (t > 1).then(|| time_conv(last, t, true, device)),
             norm_out: norm(last, device),
             conv_out: conv3(last, self.latent_channels, 1, device),
@@ -213,10 +267,11 @@ impl AutoencoderConfig {
             conv_in: conv3(self.latent_channels, last, 1, device),
             time_up: (t > 1).then(|| time_conv(last, t, false, device)),
             mid: ResBlock::new(last, last, device),
+            mid_extra: extra(device),
             ups,
             blocks: dblocks,
             norm_out: norm(first, device),
-            conv_out: conv3(first, 3, 1, device),
+            conv_out: conv3(first, pixels, 1, device),
         };
         Autoencoder {
             encoder,
@@ -235,11 +290,13 @@ impl Autoencoder {
     /// The per-frame encoder trunk: `[N, 3, H, W]` → `[N, C, h, w]` features.
     fn encode_trunk(&self, x: Tensor<4>) -> Tensor<4> {
         let e = &self.encoder;
-        let mut h = conv2d(&e.conv_in, x);
+        let mut h = conv2d(&e.conv_in, space_to_depth(x, self.config.patch));
         for (block, down) in e.blocks.iter().zip(&e.downs) {
             h = conv2d(down, block.forward(h));
         }
-        e.mid.forward(h)
+        e.mid_extra
+            .iter()
+            .fold(e.mid.forward(h), |h, b| b.forward(h))
     }
 
     /// Features `[N, C, h, w]` (one map per latent) → scaled latents.
@@ -304,11 +361,15 @@ impl Autoencoder {
             let [n, c, lh, lw] = h.dims();
             h = conv2d(up, h).reshape([n * t, c, lh, lw]);
         }
-        let mut h = d.mid.forward(h);
+        let mut h = d
+            .mid_extra
+            .iter()
+            .fold(d.mid.forward(h), |h, b| b.forward(h));
         for (up, block) in d.ups.iter().zip(&d.blocks) {
             h = block.forward(conv2d(up, upsample2(h)));
         }
-        conv2d(&d.conv_out, group_norm_silu(&d.norm_out, h))
+        let cells = conv2d(&d.conv_out, group_norm_silu(&d.norm_out, h));
+        depth_to_space(cells, self.config.patch)
     }
 
     /// Video `[B, 1 + k·T, 3, H, W]` → `[B, 1 + k, C, h, w]`: the first frame alone, then one
@@ -341,25 +402,98 @@ impl Autoencoder {
         x.reshape([b, n / b, xc, xh, xw])
     }
 
-    /// `L1 + MSE` of the reconstruction of frames `x [N·T, 3, H, W]` coded as groups of `T`.
-    pub fn reconstruction_loss(&self, x: Tensor<4>) -> Tensor<1> {
+    /// `L1 + MSE` of the reconstruction of frames `x [N·T, 3, H, W]` coded as groups of `T`,
+    /// each pixel weighted by `weights [N·T, 1, H, W]` where given (e.g. up on the pixels that
+    /// move, which are a few percent of a tabletop frame and otherwise lose to the background).
+    pub fn reconstruction_loss(&self, x: Tensor<4>, weights: Option<Tensor<4>>) -> Tensor<1> {
         let r = self.decode_frames(self.encode_groups(x.clone()));
-        let d = r - x;
-        d.clone().abs().mean() + d.square().mean()
+        weighted_l1_mse(r - x, weights)
     }
 
     /// The same for single frames `[N, 3, H, W]`, each coded alone (a conditioning frame) and
     /// compared with every one of the `T` frames decoded from it.
-    pub fn single_frame_loss(&self, x: Tensor<4>) -> Tensor<1> {
+    pub fn single_frame_loss(&self, x: Tensor<4>, weights: Option<Tensor<4>>) -> Tensor<1> {
         let t = self.temporal_factor();
-        let [n, c, h, w] = x.dims();
+        let repeat = |x: Tensor<4>| {
+            let [n, c, h, w] = x.dims();
+            x.reshape([n, 1, c, h, w])
+                .expand([n, t, c, h, w])
+                .reshape([n * t, c, h, w])
+        };
         let r = self.decode_frames(self.encode_frames(x.clone()));
-        let target = x
-            .reshape([n, 1, c, h, w])
-            .expand([n, t, c, h, w])
-            .reshape([n * t, c, h, w]);
-        let d = r - target;
-        d.clone().abs().mean() + d.square().mean()
+        weighted_l1_mse(r - repeat(x), weights.map(repeat))
+    }
+}
+
+/// `mean(w·|d|) + mean(w·d²)` over every element (`w` broadcast over channels; 1 without it).
+fn weighted_l1_mse(d: Tensor<4>, weights: Option<Tensor<4>>) -> Tensor<1> {
+    let (abs, sq) = (d.clone().abs(), d.square());
+    match weights {
+        Some(w) => {
+            let w = w.expand(abs.dims());
+            (abs * w.clone()).mean() + (sq * w).mean()
+        }
+        None => abs.mean() + sq.mean(),
+    }
+}
+
+/// `[N, C, H, W]` → `[N, C·p², H/p, W/p]`: each `p×p` cell's pixels onto channels, channel-major
+/// (`c·p² + dy·p + dx`).
+fn space_to_depth(x: Tensor<4>, p: usize) -> Tensor<4> {
+    if p == 1 {
+        return x;
+    }
+    let [n, c, h, w] = x.dims();
+    x.reshape([n, c, h / p, p, w / p, p]) // (n, c, y, dy, x, dx)
+        .permute([0, 1, 3, 5, 2, 4]) // (n, c, dy, dx, y, x)
+        .reshape([n, c * p * p, h / p, w / p])
+}
+
+/// The inverse of [`space_to_depth`].
+fn depth_to_space(x: Tensor<4>, p: usize) -> Tensor<4> {
+    if p == 1 {
+        return x;
+    }
+    let [n, cp, h, w] = x.dims();
+    let c = cp / (p * p);
+    x.reshape([n, c, p, p, h, w]) // (n, c, dy, dx, y, x)
+        .permute([0, 1, 4, 2, 5, 3]) // (n, c, y, dy, x, dx)
+        .reshape([n, c, h * p, w * p])
+}
+
+impl Autoencoder {
+    /// Checks that frames of `height × width` (with `channels` colour channels) fit this model.
+    pub fn check_frame_size(
+        &self,
+        width: usize,
+        height: usize,
+        channels: usize,
+    ) -> Result<(), String> {
+        let f = self.config.spatial_factor();
+        if channels != 3 {
+            return Err(format!("frames must be RGB (3 channels), got {channels}"));
+        }
+        if width == 0 || height == 0 || width % f != 0 || height % f != 0 {
+            return Err(format!(
+                "frames of {width}x{height} (width x height) do not fit: both sides must be \
+                 positive multiples of the spatial factor {f}"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that a video of `frames` frames can be coded (the first alone, then groups of `T`).
+    pub fn check_frame_count(&self, frames: usize) -> Result<(), String> {
+        let t = self.temporal_factor();
+        if frames == 0 || !(frames - 1).is_multiple_of(t) {
+            return Err(format!(
+                "{frames} frames cannot be coded: this model codes the first frame alone, then \
+                 groups of {t} (1 + k·{t} frames, e.g. {} or {})",
+                1 + t,
+                1 + 2 * t
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -392,6 +526,13 @@ impl Autoencoder {
             path: dir.to_path_buf(),
             message: m,
         };
+        if !dir.is_dir() {
+            return Err(err(
+                "not an autoencoder checkpoint directory (expected config.json and \
+                 model.safetensors in it)"
+                    .into(),
+            ));
+        }
         let text = std::fs::read_to_string(dir.join("config.json"))
             .map_err(|e| err(format!("config.json: {e}")))?;
         let config: AutoencoderConfig =
@@ -399,12 +540,16 @@ impl Autoencoder {
         config
             .validate()
             .map_err(|e| err(format!("config.json: {e}")))?;
+        let weights = dir.join("model.safetensors");
+        if !weights.is_file() {
+            return Err(err(
+                "model.safetensors: missing (the weights of config.json)".into(),
+            ));
+        }
         let mut model = config.init(device);
         let result = model
-            .load_from(&mut SafetensorsStore::from_file(
-                dir.join("model.safetensors"),
-            ))
-            .map_err(|e| err(e.to_string()))?;
+            .load_from(&mut SafetensorsStore::from_file(weights))
+            .map_err(|e| err(format!("model.safetensors: {e}")))?;
         if !result.missing.is_empty() || !result.errors.is_empty() {
             return Err(err(format!(
                 "weights do not fit: {} missing, {} errors",
@@ -429,9 +574,16 @@ impl Autoencoder {
         };
         config.validate().map_err(err)?;
         let source = Autoencoder::load(dir, device)?;
-        if (&source.config.channels, source.config.latent_channels)
-            != (&config.channels, config.latent_channels)
-        {
+        let trunk = |c: &AutoencoderConfig| {
+            (
+                c.channels.clone(),
+                c.latent_channels,
+                c.patch,
+                c.mid_blocks,
+                c.width,
+            )
+        };
+        if trunk(&source.config) != trunk(config) {
             return Err(err(format!(
                 "channels {:?} with {} latent channels, the new model has {:?} with {}",
                 source.config.channels,
@@ -499,8 +651,8 @@ mod tests {
         AutoencoderConfig {
             channels: vec![8, 8, 16],
             latent_channels: 4,
-            latent_scale: 1.0,
             temporal_factor,
+            ..AutoencoderConfig::default()
         }
     }
 
@@ -571,6 +723,99 @@ mod tests {
         let e = Autoencoder::load_trunk(&dir, &other, &device).unwrap_err();
         assert!(e.to_string().contains("channels"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn patch_models_code_cells_on_channels_and_old_configs_still_load() {
+        let device = Device::flex();
+        let x = Tensor::<4>::random([2, 3, 8, 12], burn::tensor::Distribution::Default, &device);
+        let cells = space_to_depth(x.clone(), 4);
+        assert_eq!(cells.dims(), [2, 48, 2, 3]);
+        // Channel c·16 + dy·4 + dx of cell (y, x) is pixel (4y + dy, 4x + dx) of channel c.
+        let v = |t: Tensor<4>, i: [usize; 4]| {
+            t.slice([
+                i[0]..i[0] + 1,
+                i[1]..i[1] + 1,
+                i[2]..i[2] + 1,
+                i[3]..i[3] + 1,
+            ])
+            .into_scalar::<f32>()
+        };
+        assert_eq!(
+            v(cells.clone(), [1, 2 * 16 + 3 * 4 + 1, 1, 2]),
+            v(x.clone(), [1, 2, 7, 9])
+        );
+        assert_eq!(max_abs4(depth_to_space(cells, 4), x), 0.0);
+
+        let config = AutoencoderConfig {
+            channels: vec![],
+            width: Some(16),
+            patch: 4,
+            mid_blocks: 2,
+            latent_channels: 4,
+            temporal_factor: 4,
+            ..AutoencoderConfig::default()
+        };
+        assert_eq!(config.spatial_factor(), 4);
+        let ae = config.init(&device);
+        assert_eq!(ae.encoder.mid_extra.len(), 1);
+        let video = Tensor::<5>::random(
+            [1, 5, 3, 16, 8],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let z = ae.encode(video.clone());
+        assert_eq!(z.dims(), [1, 2, 4, 4, 2]);
+        assert_eq!(ae.decode(z).dims(), [1, 8, 3, 16, 8]);
+        // The CPU kernels (plain device) and burn's ops (autodiff device) agree.
+        let trained = config.init(&device.clone().autodiff()).valid();
+        let frames = video.narrow(1, 1, 4).reshape([4, 3, 16, 8]);
+        let a = trained.decode_frames(trained.encode_groups(frames.clone()));
+        let on_burn = {
+            let ad = device.clone().autodiff();
+            let copy = Autoencoder::load(&save_tmp(&trained, "patch"), &ad).unwrap();
+            copy.decode_frames(copy.encode_groups(Tensor::from_data(frames.into_data(), &ad)))
+        };
+        assert!(max_abs4(a, Tensor::from_data(on_burn.into_data(), &device)) < 1e-4);
+
+        // A checkpoint config written before patch models existed reads as before.
+        let old: AutoencoderConfig = serde_json::from_str(
+            r#"{"channels":[32,64,128],"latent_channels":8,"latent_scale":0.5,"temporal_factor":4}"#,
+        )
+        .unwrap();
+        assert_eq!((old.patch, old.mid_blocks, old.width), (1, 1, None));
+        assert_eq!(old.spatial_factor(), 8);
+        let bad = AutoencoderConfig {
+            width: None,
+            ..config.clone()
+        };
+        assert!(bad.validate().unwrap_err().contains("width"));
+    }
+
+    #[test]
+    fn loading_names_the_missing_file() {
+        let device = Device::flex();
+        let dir = std::env::temp_dir().join(format!("wmunit-ae-missing-{}", std::process::id()));
+        let e = Autoencoder::load(&dir, &device).unwrap_err().to_string();
+        assert!(e.contains("config.json and model.safetensors"), "{e}");
+        small(1).init(&device).save(&dir).unwrap();
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        let e = Autoencoder::load(&dir, &device).unwrap_err().to_string();
+        assert!(e.contains("model.safetensors: missing"), "{e}");
+        std::fs::remove_file(dir.join("config.json")).unwrap();
+        let e = Autoencoder::load(&dir, &device).unwrap_err().to_string();
+        assert!(e.contains("config.json"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn max_abs4(a: Tensor<4>, b: Tensor<4>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    fn save_tmp(ae: &Autoencoder, name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("wmunit-ae-{name}-{}", std::process::id()));
+        ae.save(&dir).unwrap();
+        dir
     }
 
     fn alone_input(device: &Device) -> Tensor<5> {

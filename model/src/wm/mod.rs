@@ -3,6 +3,7 @@
 //! autoregressive rollouts.
 
 pub mod autoencoder;
+pub mod codec;
 pub mod condition;
 pub mod dit;
 pub mod dit_cpu;

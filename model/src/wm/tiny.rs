@@ -144,8 +144,8 @@ pub fn tiny_model_with(
     let autoencoder = AutoencoderConfig {
         channels: vec![8, 8, 16],
         latent_channels: 4,
-        latent_scale: 1.0,
         temporal_factor,
+        ..AutoencoderConfig::default()
     }
     .init(device);
     let tokenizer = if cond.uses_tokenizer() {

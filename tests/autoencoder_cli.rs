@@ -1,0 +1,254 @@
+//! The autoencoder through the real CLI on real files: `data gen` → `train autoencoder` (a patch
+//! model, stopped and resumed) → `autoencoder reconstruct` and `autoencoder eval` on the
+//! checkpoint just trained, and the errors a user can cause. A few steps: this checks the
+//! commands and their files, not quality.
+
+#![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
+
+use std::path::Path;
+use std::process::ExitCode;
+
+use wmunit_video::{Frame, Video, read_video, write_video};
+
+fn run(args: &[&str]) -> ExitCode {
+    wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
+}
+
+#[test]
+fn train_reconstruct_and_evaluate_an_autoencoder() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let data = p("humanoid");
+    let generate = [
+        "data",
+        "gen",
+        "--out",
+        &data,
+        "--embodiment",
+        "humanoid",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+    ];
+    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    let ae = p("ae");
+    let train = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "autoencoder",
+            "--data",
+            &data,
+            "--out",
+            &ae,
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--temporal-factor",
+            "4",
+            "--patch",
+            "4",
+            "--channels",
+            "none",
+            "--width",
+            "16",
+            "--latent-channels",
+            "4",
+            "--moving-weight",
+            "4",
+            "--save-every",
+            "1",
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    assert_eq!(train(&["--stop-at", "1"]), ExitCode::SUCCESS);
+    assert_eq!(train(&["--resume"]), ExitCode::SUCCESS);
+    let state = std::fs::read_to_string(dir.path().join("ae/train_state.json")).unwrap();
+    assert!(state.contains("\"step\": 2"), "{state}");
+    // The periodic evaluation: one row per checkpoint, with the moving-region PSNR and the
+    // benchmark's locators.
+    let log = std::fs::read_to_string(dir.path().join("ae/training_eval.jsonl")).unwrap();
+    let rows: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["step"], 2);
+    assert!(rows[1]["moving_psnr_db"].as_f64().unwrap() > 0.0);
+    assert!(rows[1]["tabletop"]["effector_found"].as_f64().is_some());
+    // A finished run has nothing left to resume; another seed is refused.
+    assert_eq!(train(&["--resume"]), ExitCode::FAILURE);
+    assert_eq!(
+        train(&["--resume", "--steps", "3", "--seed", "1"]),
+        ExitCode::FAILURE
+    );
+
+    // Reconstruct a video of the checkpoint's size: 9 frames = 1 + 2 groups of 4.
+    let episode = read_video(
+        &dir.path()
+            .join("humanoid/videos/chunk-000/observation.images.top/episode_000000.mp4"),
+    )
+    .unwrap();
+    let nine = Video::new(episode.frames()[..9].to_vec(), 10.0).unwrap();
+    let (input, out) = (p("nine.gif"), p("recon.gif"));
+    write_video(std::path::Path::new(&input), &nine).unwrap();
+    let reconstruct = |input: &str, extra: &[&str]| {
+        let mut args = vec![
+            "autoencoder",
+            "reconstruct",
+            "--checkpoint",
+            &ae,
+            "--input",
+            input,
+            "--out",
+            &out,
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    assert_eq!(reconstruct(&input, &[]), ExitCode::SUCCESS);
+    let back = read_video(std::path::Path::new(&out)).unwrap();
+    assert_eq!((back.len(), back.dimensions()), (9, (64, 64)));
+    // 7 frames cannot be grouped (refused, or trimmed to 5 on request); 60x60 frames do not
+    // fit the spatial factor; a checkpoint without weights is refused.
+    let seven = p("seven.gif");
+    write_video(
+        std::path::Path::new(&seven),
+        &Video::new(episode.frames()[..7].to_vec(), 10.0).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(reconstruct(&seven, &[]), ExitCode::FAILURE);
+    assert_eq!(reconstruct(&seven, &["--trim"]), ExitCode::SUCCESS);
+    assert_eq!(read_video(std::path::Path::new(&out)).unwrap().len(), 5);
+    let small = p("small.gif");
+    let frames = vec![Frame::new(60, 60); 5];
+    write_video(
+        std::path::Path::new(&small),
+        &Video::new(frames, 10.0).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(reconstruct(&small, &[]), ExitCode::FAILURE);
+    let broken = p("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::copy(
+        dir.path().join("ae/config.json"),
+        dir.path().join("broken/config.json"),
+    )
+    .unwrap();
+    let args = [
+        "autoencoder",
+        "reconstruct",
+        "--checkpoint",
+        &broken,
+        "--input",
+        &input,
+        "--out",
+        &out,
+    ];
+    assert_eq!(run(&args), ExitCode::FAILURE);
+
+    // Evaluation on the benchmark dataset: exact masks, both locators validated on the
+    // dataset's own frames, and the picture.
+    let (report, picture) = (p("report.json"), p("pic.png"));
+    let eval = [
+        "autoencoder",
+        "eval",
+        "--checkpoint",
+        &ae,
+        "--data",
+        &data,
+        "--episodes",
+        "2",
+        "--frames",
+        "9",
+        "--no-lpips",
+        "--out",
+        &report,
+        "--picture",
+        &picture,
+    ];
+    assert_eq!(run(&eval), ExitCode::SUCCESS);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(json["spatial_factor"], 4);
+    assert_eq!(json["compression"], 48.0);
+    let section = &json["datasets"][0];
+    assert_eq!(section["embodiment"], "humanoid");
+    assert_eq!(section["frames"], 18);
+    assert_eq!(section["moving_mask"], "exact");
+    let truth = &section["locators_on_truth"];
+    assert!(truth["effector_found"].as_f64().unwrap() >= 0.9, "{truth}");
+    assert!(
+        truth["effector_error_px"].as_f64().unwrap() < 0.5,
+        "{truth}"
+    );
+    assert_eq!(truth["object_found"], 1.0);
+    assert!(
+        section["dataset_vs_render_psnr_db"]["mean"]
+            .as_f64()
+            .unwrap()
+            > 28.0
+    );
+    // Two rows (truth, reconstruction) of six 2×-scaled tiles with 2-pixel gaps.
+    let png = image::open(&picture).unwrap();
+    assert_eq!((png.width(), png.height()), (6 * 130, 2 * 130));
+}
+
+/// The shipped autoencoder loads and keeps held-out benchmark episodes: far above the 8× model
+/// it replaces (21.7 / 24.4 dB full frame, 14.1 / 16.4 dB on the moving pixels, docs/RESULTS.md).
+#[test]
+fn the_shipped_autoencoder_reconstructs_held_out_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/autoencoder-tabletop");
+    let shipped = shipped.to_str().unwrap();
+    for kind in ["humanoid", "human"] {
+        let data = p(kind);
+        let generate = [
+            "data",
+            "gen",
+            "--out",
+            &data,
+            "--embodiment",
+            kind,
+            "--episodes",
+            "2",
+            "--split",
+            "test",
+            "--seed",
+            "11",
+        ];
+        assert_eq!(run(&generate), ExitCode::SUCCESS);
+        let report = p(&format!("{kind}.json"));
+        let eval = [
+            "autoencoder",
+            "eval",
+            "--checkpoint",
+            shipped,
+            "--data",
+            &data,
+            "--episodes",
+            "2",
+            "--frames",
+            "21",
+            "--no-lpips",
+            "--out",
+            &report,
+        ];
+        assert_eq!(run(&eval), ExitCode::SUCCESS);
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        let section = &json["datasets"][0];
+        let psnr = section["psnr_db"]["mean"].as_f64().unwrap();
+        let moving = section["moving_psnr_db"]["mean"].as_f64().unwrap();
+        let found = section["reconstruction"]["effector_found"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            psnr > 27.0 && moving > 19.0 && found > 0.5,
+            "{kind}: {section}"
+        );
+    }
+}
