@@ -80,10 +80,7 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert!(rows[1]["tabletop"]["effector_found"].as_f64().is_some());
     // A finished run has nothing left to resume; another seed is refused.
     assert_eq!(train(&["--resume"]), ExitCode::FAILURE);
-    assert_eq!(
-        train(&["--resume", "--steps", "3", "--seed", "1"]),
-        ExitCode::FAILURE
-    );
+    assert_eq!(train(&["--resume", "--seed", "1"]), ExitCode::FAILURE);
 
     // Reconstruct a video of the checkpoint's size: 9 frames = 1 + 2 groups of 4.
     let episode = read_video(
@@ -111,7 +108,7 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(reconstruct(&input, &[]), ExitCode::SUCCESS);
     let back = read_video(std::path::Path::new(&out)).unwrap();
     assert_eq!((back.len(), back.dimensions()), (9, (64, 64)));
-    // 7 frames cannot be grouped (refused, or trimmed to 5 on request); 60x60 frames do not
+    // 7 frames cannot be grouped (refused, or trimmed to 5 on request); 62x62 frames do not
     // fit the spatial factor; a checkpoint without weights is refused.
     let seven = p("seven.gif");
     write_video(
@@ -123,7 +120,7 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(reconstruct(&seven, &["--trim"]), ExitCode::SUCCESS);
     assert_eq!(read_video(std::path::Path::new(&out)).unwrap().len(), 5);
     let small = p("small.gif");
-    let frames = vec![Frame::new(60, 60); 5];
+    let frames = vec![Frame::new(62, 62); 5];
     write_video(
         std::path::Path::new(&small),
         &Video::new(frames, 10.0).unwrap(),

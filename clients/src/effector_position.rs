@@ -203,13 +203,23 @@ mod tests {
             );
             let without = Frame::from_raw(64, 64, masks[t].without_agent.clone()).unwrap();
             template.calibrate(&without);
-            // In its own frame: found, at the recorded position.
+            // In its own frame: found, at the recorded position (the best whole-pixel shift is
+            // zero; the sub-pixel refinement moves it by at most half a pixel each way).
+            let near = |l: &Located, at: (f64, f64)| {
+                (l.at.0 - at.0).abs() <= 0.5 && (l.at.1 - at.1).abs() <= 0.5
+            };
             let l = locate(&ep.frames[t], &template).unwrap();
-            assert!(l.found && l.error(truth) < 1e-9, "{kind:?}: {l:?}");
+            assert!(
+                l.found && l.rms < 1e-9 && near(&l, truth),
+                "{kind:?}: {l:?}"
+            );
             // The frame moved by (2, -1): found, moved by as much.
             let l = locate(&shifted(&ep.frames[t], 2, -1), &template).unwrap();
-            assert!(l.found, "{kind:?}: {l:?}");
-            assert!((l.at.0 - truth.0 - 2.0).abs() < 0.3 && (l.at.1 - truth.1 + 1.0).abs() < 0.3);
+            let moved = (truth.0 + 2.0, truth.1 - 1.0);
+            assert!(
+                l.found && near(&l, moved),
+                "{kind:?}: {l:?} against {moved:?}"
+            );
             // The scene without the agent: nothing matches.
             assert!(!locate(&without, &template).unwrap().found, "{kind:?}");
         }

@@ -505,8 +505,9 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             let mut valid = model.valid();
             let report = evaluate(&valid, &eval_episodes, &plain, step)?;
             if step == args.steps {
-                // Unit-variance latents for the diffusion model.
-                valid.config.latent_scale = 1.0 / report.latent_std.max(1e-6);
+                // Unit-variance latents for the diffusion model (the std was measured on latents
+                // already multiplied by the current scale, e.g. one inherited through --init).
+                valid.config.latent_scale /= report.latent_std.max(1e-6);
             }
             eprintln!(
                 "  held-out: PSNR {:.2} dB, SSIM {:.4}, moving pixels {} over {} frames{}{}",

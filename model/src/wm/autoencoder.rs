@@ -473,7 +473,7 @@ impl Autoencoder {
         if channels != 3 {
             return Err(format!("frames must be RGB (3 channels), got {channels}"));
         }
-        if width == 0 || height == 0 || width % f != 0 || height % f != 0 {
+        if width == 0 || height == 0 || !width.is_multiple_of(f) || !height.is_multiple_of(f) {
             return Err(format!(
                 "frames of {width}x{height} (width x height) do not fit: both sides must be \
                  positive multiples of the spatial factor {f}"
