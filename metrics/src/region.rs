@@ -26,20 +26,6 @@ impl Mask {
     pub fn count(&self) -> usize {
         self.bits.iter().filter(|&&b| b).count()
     }
-
-    /// The union of two masks of one size.
-    pub fn or(&self, other: &Mask) -> Mask {
-        Mask {
-            width: self.width,
-            height: self.height,
-            bits: self
-                .bits
-                .iter()
-                .zip(&other.bits)
-                .map(|(a, b)| *a || *b)
-                .collect(),
-        }
-    }
 }
 
 /// The per-pixel, per-channel median over `frames` (all of one size; the upper median for an
