@@ -129,7 +129,7 @@ fn train_world_models_and_run_the_demos() {
         "--eval-every",
         "2",
         "--eval-episodes",
-        "1",
+        "2",
         "--eval-chunks",
         "1",
     ];
@@ -139,7 +139,12 @@ fn train_world_models_and_run_the_demos() {
     let evals = std::fs::read_to_string(dir.path().join("wm_unit/eval.jsonl")).unwrap();
     let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
     assert_eq!(row["step"], 2);
-    assert!(row["psnr_db"].as_f64().unwrap().is_finite() && row["frames"].as_u64().unwrap() == 4);
+    assert!(row["psnr_db"].as_f64().unwrap().is_finite() && row["frames"].as_u64().unwrap() == 8);
+    // The periodic evaluation also checks that the model follows its actions.
+    let control = &row["controllability"][0];
+    assert_eq!(control["embodiment"], "tabletop_humanoid", "{row}");
+    assert_eq!(control["loss_gap"].as_array().unwrap().len(), 5, "{row}");
+    assert!(control["delta_psnr_db"][0].as_f64().unwrap().is_finite());
     // One latent file per dataset (training and evaluation data), reused from here on.
     assert_eq!(
         std::fs::read_dir(dir.path().join("cache")).unwrap().count(),
@@ -170,6 +175,69 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(weights(&a), weights(&b), "resumed run differs");
     assert_ne!(weights(&a), weights(&c), "fresh moments changed nothing");
     assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
+    // New unit checkpoints standardise UniT's features and also feed them to AdaLN.
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(&unit).join("config.json")).unwrap(),
+    )
+    .unwrap();
+    let features = &cfg["unit_features"];
+    assert_eq!(features["adaln"], true, "{features}");
+    let width = features["mean"].as_array().unwrap().len();
+    assert!(width > 0 && features["std"].as_array().unwrap().len() == width);
+    assert_eq!(
+        cfg["dit"]["frame_cond_dim"].as_u64().unwrap() as usize,
+        width
+    );
+
+    // Controllability, in-process (with the action loss gap) on both modes.
+    for model in [&unit, &raw] {
+        let out = p("control.json");
+        let args = [
+            "eval",
+            "controllability",
+            "--checkpoint",
+            model,
+            "--data",
+            &humanoid,
+            "--data",
+            &human,
+            "--episodes",
+            "2",
+            "--chunks",
+            "2",
+            "--steps",
+            "1",
+            "--out",
+            &out,
+        ];
+        assert_eq!(run(&args), ExitCode::SUCCESS);
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        let es = r["embodiments"].as_array().unwrap();
+        assert_eq!(es.len(), 2);
+        for e in es {
+            assert_eq!(e["loss_gap"].as_array().unwrap().len(), 5, "{e}");
+            assert!(
+                e["loss_gap"][0]["gap"]["mean"]
+                    .as_f64()
+                    .unwrap()
+                    .is_finite()
+            );
+            assert_eq!(e["delta_psnr_db"]["count"], 4, "2 episodes × 2 chunks");
+            assert_eq!(e["delta_psnr_per_chunk_db"].as_array().unwrap().len(), 2);
+            // The locator is validated on the dataset's own frames.
+            let on_truth = e["effector"]["on_truth"]["found"].as_f64().unwrap();
+            assert!(on_truth > 0.9, "{e}");
+            assert_eq!(e["object_per_chunk"].as_array().unwrap().len(), 2);
+        }
+        std::fs::remove_file(&out).unwrap();
+        // Episodes too short for the chunks asked for: refused, and no report is left.
+        let mut long = args.to_vec();
+        long[11] = "1000";
+        assert_eq!(long[10], "--chunks");
+        assert_eq!(run(&long), ExitCode::FAILURE);
+        assert!(!Path::new(&out).exists());
+    }
     // A temporally compressed autoencoder (4 frames per latent), started from the per-frame one,
     // and a world model on it: a chunk of 4 frames is one latent frame.
     let ae4 = p("ae4");
@@ -231,7 +299,7 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(run(&wm4_args), ExitCode::SUCCESS);
     let evals = std::fs::read_to_string(dir.path().join("wm_raw4/eval.jsonl")).unwrap();
     let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
-    assert_eq!(row["frames"], 4, "{row}");
+    assert_eq!(row["frames"], 8, "{row}");
     let model = WorldModel::load(Path::new(&wm4), &Device::flex()).unwrap();
     assert_eq!(
         (model.latent_frames(), model.info().frames_per_chunk),

@@ -40,6 +40,9 @@ pub struct EvalArgs {
 
 #[derive(Subcommand)]
 enum EvalSub {
+    /// Does the world model follow its actions? ΔPSNR own − swapped, swap vs seed distance,
+    /// effector tracking, objects found and (in-process) the action loss gap, per embodiment.
+    Controllability(crate::controllability::ControllabilityArgs),
     /// Combine shard reports into the report of one unsharded run.
     Merge {
         /// Shard reports written by `wmunit eval --shard i/n --out PART`.
@@ -164,6 +167,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             return emit(&merged, out.as_ref(), csv.as_ref());
         }
         Some(EvalSub::Compare { a, b, out }) => return compare(&a, &b, out.as_ref()),
+        Some(EvalSub::Controllability(c)) => return crate::controllability::run(c),
         None => {}
     }
     let config = EvalConfig {

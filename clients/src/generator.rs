@@ -77,6 +77,27 @@ impl Generator {
         })
     }
 
+    /// `(state_dim, action_dim)` of an embodiment the model serves; an error names those it
+    /// serves otherwise.
+    pub fn embodiment(&self, name: &str) -> anyhow::Result<(usize, usize)> {
+        match self {
+            Generator::Local(wm) => {
+                let id = wm.normalizer(name)?.embodiment_id;
+                let e = wm
+                    .info()
+                    .embodiments
+                    .iter()
+                    .find(|e| e.id == id)
+                    .ok_or_else(|| anyhow::anyhow!("no info for embodiment {name}"))?;
+                Ok((e.state_dim, e.action_dim))
+            }
+            Generator::Remote(c) => {
+                let e = c.remote.embodiment(name)?;
+                Ok((e.state_dim as usize, e.action_dim as usize))
+            }
+        }
+    }
+
     /// Generates every spec's frames. In-process they share one batched rollout; against a
     /// server they go as concurrent requests, at most the server's `max_batch` at a time, so
     /// its scheduler batches them without filling its queue.

@@ -10,6 +10,7 @@ mod bench_rollout;
 mod bench_serve;
 mod bench_tabletop;
 mod bench_tokenizer;
+mod controllability;
 mod data;
 mod demo;
 mod device;

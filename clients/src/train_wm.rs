@@ -20,13 +20,14 @@ use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
 use wmunit_model::unit::UnitTokenizer;
+use wmunit_model::wm::condition::raw_features;
 use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::train::{ema_update, flow_matching_loss};
 use wmunit_model::wm::{
-    Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, WmConfig,
-    WorldModel,
+    Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, UnitFeatures,
+    WmConfig, WorldModel,
 };
 
 use crate::resume;
@@ -97,6 +98,10 @@ pub struct WmArgs {
     /// Continue from `--out`'s last checkpoint: weights, EMA, step and AdamW's moments.
     #[arg(long)]
     resume: bool,
+    /// Modes with a tokenizer: also add the standardised UniT features to every generated
+    /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    unit_adaln: bool,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -344,6 +349,48 @@ fn load_sources(
     Ok(out)
 }
 
+/// Chunks drawn for the UniT feature statistics.
+const FEATURE_STAT_CHUNKS: usize = 1024;
+
+/// Mean and deviation of UniT's features over training chunks drawn like the batches.
+fn feature_statistics(
+    tok: &UnitTokenizer,
+    sources: &[Source],
+    horizon: usize,
+    frames_per_latent: usize,
+    seed: u64,
+    adaln: bool,
+) -> anyhow::Result<UnitFeatures> {
+    let mut rng = Rng::derive(seed, "unit-feature-stats", 0);
+    let mut rows: Vec<Vec<f32>> = Vec::with_capacity(FEATURE_STAT_CHUNKS);
+    let mut tries = 0;
+    while rows.len() < FEATURE_STAT_CHUNKS && tries < 4 * FEATURE_STAT_CHUNKS {
+        let mut chunks = ChunkBatch::new(horizon, frames_per_latent);
+        for i in 0..64 {
+            tries += 1;
+            let s = &sources[(rows.len() + i) % sources.len()];
+            let ep = &s.episodes[rng.below(s.episodes.len())];
+            if ep.len() <= horizon {
+                continue;
+            }
+            let t = rng.below(ep.len() - horizon);
+            let (actions, _) = ep.actions(&s.norm, t, horizon)?;
+            chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
+        }
+        if chunks.is_empty() {
+            continue;
+        }
+        let f = raw_features(tok, &chunks)?;
+        let [_, q, d] = f.dims();
+        let v = f
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        rows.extend(v.chunks_exact(q * d).map(<[f32]>::to_vec));
+    }
+    Ok(UnitFeatures::measure(&rows, adaln)?)
+}
+
 fn lr_at(step: usize, total: usize, peak: f64) -> f64 {
     let warmup = (total / 50).clamp(1, 500);
     if step < warmup {
@@ -399,8 +446,20 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let config = match &args.init {
         Some(dir) => WorldModel::load(dir, &plain)?.config,
         None => {
+            let unit_features = match &tokenizer {
+                Some(tok) => feature_statistics(
+                    tok,
+                    &sources,
+                    args.horizon,
+                    autoencoder.temporal_factor(),
+                    args.seed,
+                    args.unit_adaln,
+                )?,
+                None => UnitFeatures::default(),
+            };
             let (context_dim, frame_cond_dim) = cond.dit_widths(
-                tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim),
+                tokenizer.as_ref().map(UnitTokenizer::feature_shape),
+                unit_features.adaln,
                 autoencoder.temporal_factor(),
             );
             WmConfig {
@@ -434,6 +493,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 cond_dropout: 0.1,
                 default_chunks: 10,
                 max_chunks: 64,
+                unit_features,
             }
         }
     };
@@ -569,9 +629,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         let keep: Vec<bool> = (0..n).map(|_| !rng.chance(config.cond_dropout)).collect();
         let tau = config.train_times.sample_batch(&mut rng, n);
         let noise: Vec<f32> = (0..n * lat * per).map(|_| rng.normal() as f32).collect();
-        let cond_in = config
-            .cond
-            .condition(tokenizer.as_ref(), &chunks, &keep, &device)?;
+        let cond_in = config.cond.condition(
+            tokenizer.as_ref(),
+            &config.unit_features,
+            &chunks,
+            &keep,
+            &device,
+        )?;
         let latents =
             Tensor::<5>::from_data(TensorData::new(latents, [n, lat + 1, c, lh, lw]), &device);
         let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), &device);
@@ -611,7 +675,28 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 args.eval_chunks,
                 step,
             )?;
-            eprintln!("  eval: {}", serde_json::to_string(&report)?);
+            let control: Vec<String> = report
+                .controllability
+                .iter()
+                .map(|c| {
+                    let gap = c.loss_gap.iter().find(|g| g.0 == 0.3).copied();
+                    format!(
+                        "{}: ΔPSNR {:.2} ± {:.2} dB, seed − swap {:.2} dB, loss gap at τ 0.3 {}",
+                        c.embodiment,
+                        c.delta_psnr_db.0,
+                        c.delta_psnr_db.1,
+                        c.seed_minus_swap_db.0,
+                        gap.map_or("-".into(), |g| format!("{:.5} ± {:.5}", g.1, g.2))
+                    )
+                })
+                .collect();
+            eprintln!(
+                "  eval: PSNR {:.2} dB, SSIM {:.4} over {} frames; {}",
+                report.psnr_db,
+                report.ssim,
+                report.frames,
+                control.join("; ")
+            );
             let mut f = std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)
@@ -654,7 +739,76 @@ pub struct EvalReport {
     pub frames: usize,
     pub psnr_db: f64,
     pub ssim: f64,
+    /// Per held-out dataset with at least 2 long enough episodes: does the model follow its
+    /// actions (`wmunit eval controllability`'s measures, without the locators).
+    pub controllability: Vec<ControlSummary>,
     pub seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ControlSummary {
+    pub embodiment: String,
+    /// ΔPSNR own − swapped actions against the truth (mean, 95% CI half-width), dB.
+    pub delta_psnr_db: (f64, f64),
+    /// Seed distance − swap distance, dB (positive: actions move the video more than noise).
+    pub seed_minus_swap_db: (f64, f64),
+    /// `(τ, swapped − own loss, CI)` at each of the gap's τ values.
+    pub loss_gap: Vec<(f64, f64, f64)>,
+}
+
+/// The periodic controllability check of one held-out source.
+fn control_summary(
+    wm: &WorldModel,
+    s: &Source,
+    episodes: usize,
+    chunks: usize,
+) -> anyhow::Result<Option<ControlSummary>> {
+    use crate::controllability::{Episode, Setup, loss_gaps, score_videos};
+    let hz = wm.config.horizon;
+    let eps: Vec<Episode> = s
+        .episodes
+        .iter()
+        .filter(|e| e.frames.len() > chunks * hz)
+        .take(episodes)
+        .map(|e| Episode {
+            frames: e.frames[..=chunks * hz].to_vec(),
+            states: e.episode.state.clone(),
+            actions: e.episode.action.clone(),
+            truth: None,
+        })
+        .collect();
+    if eps.len() < 2 {
+        return Ok(None);
+    }
+    let Some(info) = wm
+        .info()
+        .embodiments
+        .iter()
+        .find(|e| e.id == s.norm.embodiment_id)
+    else {
+        return Ok(None);
+    };
+    let setup = Setup {
+        embodiment: &info.name,
+        state_dim: info.state_dim,
+        action_dim: info.action_dim,
+        horizon: hz,
+        chunks,
+        seed: 0,
+        steps: None,
+        guidance: None,
+    };
+    let r = score_videos(&setup, &eps, |specs| Ok(wm.rollout(specs, |_, _, _| {})?))?;
+    let gaps = loss_gaps(wm, &setup, &eps)?;
+    Ok(Some(ControlSummary {
+        embodiment: info.name.clone(),
+        delta_psnr_db: (r.delta_psnr_db.mean, r.delta_psnr_db.ci95),
+        seed_minus_swap_db: (r.seed_minus_swap_db.mean, r.seed_minus_swap_db.ci95),
+        loss_gap: gaps
+            .iter()
+            .map(|g| (g.tau, g.gap.mean, g.gap.ci95))
+            .collect(),
+    }))
 }
 
 /// Rollouts of the first `episodes` episodes of each held-out source (up to `chunks` chunks,
@@ -702,12 +856,17 @@ pub fn evaluate(
             n += 1;
         }
     }
+    let mut controllability = Vec::new();
+    for s in sources {
+        controllability.extend(control_summary(wm, s, episodes, chunks)?);
+    }
     Ok(EvalReport {
         step,
         rollouts: videos.len(),
         frames: n,
         psnr_db: psnr / n.max(1) as f64,
         ssim: ssim / n.max(1) as f64,
+        controllability,
         seconds: started.elapsed().as_secs_f64(),
     })
 }

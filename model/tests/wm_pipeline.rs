@@ -246,3 +246,36 @@ fn temporally_compressed_autoencoders_generate_whole_chunks() {
     let e = tiny_model_with(CondMode::Unit, 3, &device).err().unwrap();
     assert!(e.to_string().contains("temporal factor 3"), "{e}");
 }
+
+#[test]
+fn one_state_is_carried_forward_through_the_actions() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Raw, &device).unwrap();
+    let info = wm.info().clone();
+    let e = info
+        .embodiments
+        .iter()
+        .find(|e| e.name == "tabletop_human")
+        .unwrap();
+    assert_eq!(
+        e.state_names, e.action_names,
+        "tabletop actions are next states"
+    );
+    let one = spec(&wm, "tabletop_human", 3, 4);
+    let (s, a, h) = (e.state_dim, e.action_dim, info.horizon);
+    // Chunk k starts where chunk k − 1's last action put the body.
+    let mut derived = one.state.clone();
+    for c in 1..3 {
+        derived.extend_from_slice(&one.actions[(c * h - 1) * a..c * h * a]);
+    }
+    assert_eq!(derived.len(), 3 * s);
+    let reused: Vec<f32> = (0..3).flat_map(|_| one.state.clone()).collect();
+    let with = |state: Vec<f32>| {
+        let mut sp = one.clone();
+        sp.state = state;
+        wm.rollout(vec![sp], |_, _, _| {}).unwrap().remove(0)
+    };
+    let got = with(one.state.clone());
+    assert_eq!(got, with(derived));
+    assert_ne!(got, with(reused), "the derived states must matter");
+}

@@ -228,6 +228,11 @@ impl UnitTokenizer {
         })
     }
 
+    /// `(Q, D)` of the features [`Self::encode_actions`] returns per chunk.
+    pub fn feature_shape(&self) -> (usize, usize) {
+        (self.config.query_num, self.config.vq_cfg.e_dim)
+    }
+
     /// The action-only route's pre-quantisation features `[B, Q, D]`: what WM-UniT conditions on.
     pub fn encode_actions(
         &self,

@@ -8,6 +8,13 @@
 //! - `action-tokenizer`: like `unit`, from a tokenizer trained without visual anchoring (WM-Action).
 //!
 //! Classifier-free guidance drops the condition by zeroing its input (`keep[i] = false`).
+//!
+//! On a constructed task whose future depends only on the action (`model/tests/
+//! condition_pathway.rs`, 1500 steps of a tiny DiT), cross-attention alone on UniT's features
+//! learns nothing (ΔPSNR 0.0 dB, standardised or not), while the raw-action mode, which drives
+//! AdaLN, reaches 2.3–9.4 dB depending on the seed. [`UnitFeatures`] therefore standardises the
+//! features with statistics measured on the training set and can add them, flattened, to every
+//! generated frame's AdaLN embedding beside the cross-attention (6.4 dB on the same task).
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -52,20 +59,27 @@ impl CondMode {
         self != CondMode::Raw
     }
 
-    /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's width and
+    /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's output
+    /// (`queries × dim` features; `None` for `raw`), whether its features also go to AdaLN, and
     /// the autoencoder's frames per latent frame.
-    pub fn dit_widths(self, tokenizer_dim: usize, frames_per_latent: usize) -> (usize, usize) {
-        match self {
-            CondMode::Raw => (0, (frames_per_latent + 1) * UNIFIED_DIM),
-            _ => (tokenizer_dim, 0),
+    pub fn dit_widths(
+        self,
+        tokenizer: Option<(usize, usize)>,
+        adaln: bool,
+        frames_per_latent: usize,
+    ) -> (usize, usize) {
+        match (self, tokenizer) {
+            (CondMode::Raw, _) | (_, None) => (0, (frames_per_latent + 1) * UNIFIED_DIM),
+            (_, Some((q, d))) => (d, if adaln { q * d } else { 0 }),
         }
     }
 
     /// The DiT condition for a batch of chunks generating `1 + horizon / frames_per_latent`
-    /// latent frames.
+    /// latent frames; `features` says how UniT features enter (ignored by `raw`).
     pub fn condition(
         self,
         tokenizer: Option<&UnitTokenizer>,
+        features: &UnitFeatures,
         chunks: &ChunkBatch,
         keep: &[bool],
         device: &Device,
@@ -110,43 +124,126 @@ impl CondMode {
                     WmError::checkpoint(format!("mode `{}` needs a tokenizer", self.name()))
                 })?;
                 let tdev = tok.pos_embed.val().device();
-                // The tokenizer reads windows of its own horizon: a shorter chunk is held at its
-                // last action, as the data loader clamps windows at an episode's end.
-                let th = tok.config.action_horizon;
-                let mut a = Vec::with_capacity(b * th * u);
-                for row in 0..b {
-                    for i in 0..th {
-                        let r = row * h + i.min(h - 1);
-                        a.extend_from_slice(&chunks.actions[r * u..(r + 1) * u]);
-                    }
-                }
-                let actions = Tensor::from_data(TensorData::new(a, [b, th, u]), &tdev);
-                let state =
-                    Tensor::from_data(TensorData::new(chunks.state.clone(), [b, 1, u]), &tdev);
-                let ids: Vec<i64> = chunks
-                    .embodiment_ids
-                    .iter()
-                    .map(|&i| i64::from(i))
-                    .collect();
-                let ids = Tensor::<1, Int>::from_ints(ids.as_slice(), &tdev);
-                let features = tok
-                    .encode_actions(actions, state, ids)
-                    .map_err(|e| WmError::Internal(e.to_string()))?;
+                let raw = raw_features(tok, chunks)?;
+                let [_, q, d] = raw.dims();
+                let scaled = features.standardise(raw)?;
                 let keep: Vec<f32> = (0..b).map(mask).collect();
                 let keep = Tensor::<3>::from_data(TensorData::new(keep, [b, 1, 1]), &tdev);
-                let context = Tensor::from_data((features * keep).into_data(), device);
+                let context = Tensor::from_data((scaled * keep).into_data(), device);
+                // Latent frame 0 (the clean conditioning frame) gets nothing, as in `raw`.
+                let per_frame = features.adaln.then(|| {
+                    let flat = context.clone().reshape([b, 1, q * d]);
+                    let frames = h / g;
+                    let mut parts = vec![flat.zeros_like()];
+                    parts.extend(std::iter::repeat_n(flat, frames));
+                    Tensor::cat(parts, 1)
+                });
                 Ok(DitCondition {
                     context: Some(context),
-                    per_frame: None,
+                    per_frame,
                 })
             }
         }
     }
 }
 
+/// UniT's `before_quant` features `[B, Q, D]` of a batch of chunks. The tokenizer reads windows
+/// of its own horizon: a shorter chunk is held at its last action, as the data loader clamps
+/// windows at an episode's end.
+pub fn raw_features(tok: &UnitTokenizer, chunks: &ChunkBatch) -> Result<Tensor<3>, WmError> {
+    let (b, h, u) = (chunks.len(), chunks.horizon, UNIFIED_DIM);
+    let tdev = tok.pos_embed.val().device();
+    let th = tok.config.action_horizon;
+    let mut a = Vec::with_capacity(b * th * u);
+    for row in 0..b {
+        for i in 0..th {
+            let r = row * h + i.min(h - 1);
+            a.extend_from_slice(&chunks.actions[r * u..(r + 1) * u]);
+        }
+    }
+    let actions = Tensor::from_data(TensorData::new(a, [b, th, u]), &tdev);
+    let state = Tensor::from_data(TensorData::new(chunks.state.clone(), [b, 1, u]), &tdev);
+    let ids: Vec<i64> = chunks
+        .embodiment_ids
+        .iter()
+        .map(|&i| i64::from(i))
+        .collect();
+    let ids = Tensor::<1, Int>::from_ints(ids.as_slice(), &tdev);
+    tok.encode_actions(actions, state, ids)
+        .map_err(|e| WmError::Internal(e.to_string()))
+}
+
 impl std::fmt::Display for CondMode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+/// How UniT's `before_quant` features `[Q, D]` condition the DiT: standardised per element with
+/// the training set's mean and standard deviation (empty = as they are, for checkpoints made
+/// before), and with `adaln` also flattened into every generated frame's AdaLN embedding, beside
+/// the cross-attention.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct UnitFeatures {
+    /// `[Q·D]`.
+    #[serde(default)]
+    pub mean: Vec<f32>,
+    /// `[Q·D]`, each positive.
+    #[serde(default)]
+    pub std: Vec<f32>,
+    #[serde(default)]
+    pub adaln: bool,
+}
+
+impl UnitFeatures {
+    /// Statistics of `rows` feature sets, each `[Q·D]` (a floor on the deviation keeps a constant
+    /// element from being blown up).
+    pub fn measure(rows: &[Vec<f32>], adaln: bool) -> Result<UnitFeatures, WmError> {
+        let n = rows.len();
+        let width = rows.first().map_or(0, Vec::len);
+        if n < 2 || rows.iter().any(|r| r.len() != width) {
+            return Err(WmError::Internal(format!(
+                "feature statistics need at least 2 equally long rows, got {n}"
+            )));
+        }
+        let mut mean = vec![0.0f64; width];
+        for r in rows {
+            for (m, &x) in mean.iter_mut().zip(r) {
+                *m += f64::from(x) / n as f64;
+            }
+        }
+        let mut var = vec![0.0f64; width];
+        for r in rows {
+            for ((v, &x), m) in var.iter_mut().zip(r).zip(&mean) {
+                *v += (f64::from(x) - m).powi(2) / (n - 1) as f64;
+            }
+        }
+        let largest = var.iter().cloned().fold(0.0, f64::max).sqrt();
+        let floor = (largest * 1e-3).max(1e-8);
+        Ok(UnitFeatures {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            std: var.iter().map(|v| v.sqrt().max(floor) as f32).collect(),
+            adaln,
+        })
+    }
+
+    /// `features [B, Q, D]` standardised (unchanged without statistics).
+    pub fn standardise(&self, features: Tensor<3>) -> Result<Tensor<3>, WmError> {
+        if self.mean.is_empty() {
+            return Ok(features);
+        }
+        let [_, q, d] = features.dims();
+        if self.mean.len() != q * d || self.std.len() != q * d {
+            return Err(WmError::checkpoint(format!(
+                "unit_features has {} means and {} deviations for {q}×{d} tokenizer features",
+                self.mean.len(),
+                self.std.len()
+            )));
+        }
+        let device = features.device();
+        let mean = Tensor::<3>::from_data(TensorData::new(self.mean.clone(), [1, q, d]), &device);
+        let std = Tensor::<3>::from_data(TensorData::new(self.std.clone(), [1, q, d]), &device);
+        Ok((features - mean) / std)
     }
 }
 

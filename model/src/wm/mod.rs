@@ -5,6 +5,7 @@
 pub mod autoencoder;
 pub mod codec;
 pub mod condition;
+pub mod controllability;
 pub mod dit;
 pub mod dit_cpu;
 pub mod error;
@@ -17,7 +18,7 @@ pub mod tiny;
 pub mod train;
 
 pub use autoencoder::{Autoencoder, AutoencoderConfig};
-pub use condition::{ChunkBatch, CondMode};
+pub use condition::{ChunkBatch, CondMode, UnitFeatures};
 pub use dit::{Dit, DitCondition, DitConfig};
 pub use error::WmError;
 pub use pipeline::{ActionEncoding, EmbodimentInfo, ModelInfo, WmConfig, WorldModel};

@@ -21,7 +21,7 @@ use wmunit_data::unified::{pad_actions, pad_state};
 use wmunit_data::{Normalizer, Registry, UNIFIED_DIM};
 
 use super::autoencoder::Autoencoder;
-use super::condition::CondMode;
+use super::condition::{CondMode, UnitFeatures};
 use wmunit_kernels::dit::CpuDit;
 
 use super::dit::{Dit, DitCondition, DitConfig};
@@ -62,6 +62,9 @@ pub struct WmConfig {
     pub default_chunks: usize,
     #[serde(default = "max_chunks")]
     pub max_chunks: usize,
+    /// How UniT features enter the DiT (modes with a tokenizer).
+    #[serde(default)]
+    pub unit_features: UnitFeatures,
 }
 
 fn one() -> f64 {
@@ -194,7 +197,27 @@ impl WorldModel {
             (false, Some(_)) => return bad(format!("mode `{}` takes no tokenizer", config.cond)),
             _ => {}
         }
-        let widths = config.cond.dit_widths(tokenizer_dim, frames_per_latent);
+        let feature_shape = tokenizer.as_ref().map(UnitTokenizer::feature_shape);
+        let widths =
+            config
+                .cond
+                .dit_widths(feature_shape, config.unit_features.adaln, frames_per_latent);
+        if let Some((q, d)) = feature_shape {
+            let u = &config.unit_features;
+            if !(u.mean.is_empty() && u.std.is_empty())
+                && (u.mean.len() != q * d
+                    || u.std.len() != q * d
+                    || u.std.iter().any(|&s| !(s > 0.0 && s.is_finite())))
+            {
+                return bad(format!(
+                    "unit_features needs {} means and {} positive deviations ({q}×{d} features), has {} and {}",
+                    q * d,
+                    q * d,
+                    u.mean.len(),
+                    u.std.len()
+                ));
+            }
+        }
         if widths != (config.dit.context_dim, config.dit.frame_cond_dim) {
             return bad(format!(
                 "mode `{}` needs DiT condition widths (context {}, per-frame {}), the config has ({}, {})",

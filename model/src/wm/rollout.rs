@@ -29,8 +29,10 @@ pub struct RolloutSpec {
     pub observation: Frame,
     /// Embodiment name (`tabletop_human`) or numeric id.
     pub embodiment: String,
-    /// `[state_dim]` (the state at the first chunk, reused for later chunks) or
-    /// `[chunks, state_dim]` (the state at each chunk's start, when known).
+    /// `[state_dim]` (the state at the first chunk) or `[chunks, state_dim]` (the state at each
+    /// chunk's start, when known). Given one state, later chunks start at the previous chunk's
+    /// last action where actions are next states (the embodiment's action names are its state
+    /// names), and reuse the one state otherwise.
     pub state: Vec<f32>,
     /// `[chunks, horizon, action_dim]`, row-major.
     pub actions: Vec<f32>,
@@ -137,11 +139,17 @@ impl WorldModel {
                 format!("a finite weight in 0..={MAX_GUIDANCE}, got {guidance}"),
             ));
         }
+        let actions_are_states = e.state_names == e.action_names && e.state_dim == e.action_dim;
         let mut chunks = Vec::with_capacity(k);
         for c in 0..k {
-            let s = if states_given == 1 { 0 } else { c };
-            let state = &spec.state[s * e.state_dim..(s + 1) * e.state_dim];
-            let actions = &spec.actions[c * hz * e.action_dim..(c + 1) * hz * e.action_dim];
+            let (s, a) = (e.state_dim, e.action_dim);
+            let state = match (states_given, c) {
+                (1, 0) => &spec.state[..],
+                (1, _) if actions_are_states => &spec.actions[(c * hz - 1) * a..c * hz * a],
+                (1, _) => &spec.state[..],
+                _ => &spec.state[c * s..(c + 1) * s],
+            };
+            let actions = &spec.actions[c * hz * a..(c + 1) * hz * a];
             let (state, actions) = self.unify(norm, state, actions)?;
             chunks.push((actions, state));
         }
@@ -245,10 +253,13 @@ impl WorldModel {
             both.embodiment_ids
                 .extend_from_slice(&chunks.embodiment_ids);
         }
-        let cond = self
-            .config
-            .cond
-            .condition(self.tokenizer.as_ref(), &both, &keep, &device)?;
+        let cond = self.config.cond.condition(
+            self.tokenizer.as_ref(),
+            &self.config.unit_features,
+            &both,
+            &keep,
+            &device,
+        )?;
         let weights = Tensor::<5>::from_data(TensorData::new(weights, [n, 1, 1, 1, 1]), &device);
         let rows = keep.len();
         let x0_rows = if cfg {

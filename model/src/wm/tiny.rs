@@ -83,8 +83,13 @@ pub fn tiny_config(cond: CondMode) -> WmConfig {
 
 /// The tiny model's config for `cond` over an autoencoder of `temporal_factor`.
 pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
-    let (context_dim, frame_cond_dim) =
-        cond.dit_widths(tiny_unit_config().vq_cfg.e_dim, temporal_factor);
+    let unit = tiny_unit_config();
+    let (context_dim, frame_cond_dim) = cond.dit_widths(
+        cond.uses_tokenizer()
+            .then_some((unit.query_num, unit.vq_cfg.e_dim)),
+        false,
+        temporal_factor,
+    );
     WmConfig {
         cond,
         dit: DitConfig {
@@ -116,6 +121,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         cond_dropout: 0.1,
         default_chunks: 3,
         max_chunks: 8,
+        unit_features: Default::default(),
     }
 }
 

@@ -20,6 +20,18 @@ pub fn flow_matching_loss(
     tau: &[f64],
     noise: Tensor<5>,
 ) -> Tensor<1> {
+    // Every sample has as many elements, so the mean of the per-sample means is the mean.
+    flow_matching_losses(dit, latents, cond, tau, noise).mean()
+}
+
+/// [`flow_matching_loss`] per sample: `[B]`.
+pub fn flow_matching_losses(
+    dit: &Dit,
+    latents: Tensor<5>,
+    cond: &DitCondition,
+    tau: &[f64],
+    noise: Tensor<5>,
+) -> Tensor<1> {
     let [b, t, ..] = latents.dims();
     let hz = t - 1;
     let device = latents.device();
@@ -35,7 +47,10 @@ pub fn flow_matching_loss(
             cond,
         )
         .narrow(1, 1, hz);
-    (v - target_velocity(future, noise)).square().mean()
+    let err = (v - target_velocity(future, noise))
+        .square()
+        .reshape([b as i32, -1]);
+    err.mean_dim(1).reshape([b])
 }
 
 /// Exponential moving average of a module's float parameters: `ema ← d·ema + (1 − d)·model`.

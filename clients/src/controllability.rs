@@ -1,0 +1,714 @@
+//! `wmunit eval controllability`: does the world model follow its actions? On held-out episodes
+//! of each dataset (one embodiment each), per chunk:
+//!
+//! - ΔPSNR (Genie's ΔtPSNR): PSNR(truth, rollout with the episode's own actions) − PSNR(truth,
+//!   rollout with the next episode's motion re-based on this episode's start pose,
+//!   `a′_t = s₀ + a_j,t − s_j,0`, and its states re-based alike);
+//! - swap distance against seed distance: PSNR between the own- and swapped-action videos, and
+//!   between two seeds with the own actions (actions should move the video more than noise);
+//! - effector tracking (tabletop benchmark datasets): the effector located in generated frames
+//!   against the path the recorded states give through the kinematics, for own and swapped
+//!   actions, with the locator's own score on the dataset's frames;
+//! - the task object found in generated frames, and where, per chunk;
+//! - with a local checkpoint, the action loss gap: the held-out flow-matching loss with swapped
+//!   actions minus the loss with the own ones, at fixed τ values and fixed noise.
+//!
+//! Every statistic is a mean over (episode, chunk) pairs with its 95% confidence interval; the
+//! paired ones (ΔPSNR, the gap, seed − swap distance) are means of per-pair differences.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use burn::tensor::{Tensor, TensorData};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use wmunit_data::rng::Rng;
+use wmunit_data::{LeRobotDataset, LoadedEpisode, Registry};
+use wmunit_metrics::psnr::psnr_frame;
+use wmunit_metrics::summary::{Aggregate, Summary};
+use wmunit_model::wm::controllability::rebase;
+use wmunit_model::wm::frames::frames_to_tensor;
+use wmunit_model::wm::{ChunkBatch, RolloutSpec, WorldModel};
+use wmunit_video::Frame;
+
+use crate::effector_position::{SEARCH, locate};
+use crate::generator::Generator;
+use crate::object_position::centroid;
+use crate::tabletop_truth::{EpisodeTruth, Tabletop};
+
+/// τ values of the action loss gap (τ = 1 is data): the buckets below 0.5 are where the
+/// future is mostly noise and the actions must say where things go.
+pub const GAP_TAUS: [f64; 5] = [0.1, 0.3, 0.5, 0.7, 0.9];
+/// PSNR of identical frames is infinite; frame PSNRs are capped here so means stay finite.
+pub const PSNR_CAP: f64 = 100.0;
+/// Effector error counted for a frame where the effector is not found near its true path: one
+/// pixel beyond the locator's search window.
+pub const MISSED_PX: f64 = SEARCH as f64 + 1.0;
+
+#[derive(Args)]
+pub struct ControllabilityArgs {
+    /// World-model checkpoint, run in-process (also gives the action loss gap).
+    #[arg(long, conflicts_with = "server", required_unless_present = "server")]
+    checkpoint: Option<PathBuf>,
+    /// A running `wmunit serve` (e.g. http://127.0.0.1:50051).
+    #[arg(long)]
+    server: Option<String>,
+    /// Held-out LeRobot datasets, one embodiment each (repeat).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Episodes per dataset (the first N; at least 2, each swapped with the next).
+    #[arg(long, default_value_t = 8)]
+    episodes: usize,
+    /// Chunks per rollout.
+    #[arg(long, default_value_t = 3)]
+    chunks: usize,
+    /// Sampler steps (default: the checkpoint's).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Guidance weight (default: the checkpoint's).
+    #[arg(long)]
+    guidance: Option<f32>,
+    /// Noise seed of the rollouts (the seed-distance rollouts use seed + 1).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Report file (JSON); printed to stdout when absent.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Compute device for `--checkpoint`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+/// A paired difference and the two sides it comes from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LossGap {
+    pub tau: f64,
+    /// Swapped − own, per chunk.
+    pub gap: Aggregate,
+    pub own: Aggregate,
+    pub swapped: Aggregate,
+}
+
+/// Effector tracking in one set of frames.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Tracking {
+    /// Share of frames where the locator finds the effector near the true path.
+    pub found: f64,
+    /// Per frame: the distance from the true path where found, [`MISSED_PX`] where not.
+    pub error_px: Aggregate,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EffectorReport {
+    /// The locator on the dataset's own frames (its error floor).
+    pub on_truth: Tracking,
+    pub own: Tracking,
+    pub swapped: Tracking,
+    /// own / swapped mean error (the target is at most 1/3).
+    pub own_over_swapped: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectChunk {
+    /// Frames of this chunk whose dataset frame shows the task object.
+    pub frames: usize,
+    /// Share of those where it is found in the own-action rollout.
+    pub found: Option<f64>,
+    /// Mean distance (px) from where the detector finds it in the dataset frame.
+    pub error_px: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmbodimentReport {
+    pub dataset: String,
+    pub embodiment: String,
+    pub episodes: usize,
+    /// Empty against a server (the loss needs the network itself).
+    pub loss_gap: Vec<LossGap>,
+    /// Own − swapped PSNR against the truth, over (episode, chunk) pairs.
+    pub delta_psnr_db: Aggregate,
+    pub delta_psnr_per_chunk_db: Vec<Aggregate>,
+    pub psnr_own_db: Aggregate,
+    pub psnr_swapped_db: Aggregate,
+    /// PSNR between the own- and the swapped-action video.
+    pub swap_distance_db: Aggregate,
+    /// PSNR between two seeds with the own actions.
+    pub seed_distance_db: Aggregate,
+    /// Seed distance − swap distance (positive: the actions move the video more than noise).
+    pub seed_minus_swap_db: Aggregate,
+    pub effector: Option<EffectorReport>,
+    pub object_per_chunk: Vec<ObjectChunk>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllabilityReport {
+    pub model: String,
+    pub chunks: usize,
+    pub frames_per_chunk: usize,
+    pub seed: u64,
+    pub steps: Option<usize>,
+    pub guidance: Option<f32>,
+    pub embodiments: Vec<EmbodimentReport>,
+}
+
+/// One held-out episode as the evaluation needs it.
+pub struct Episode {
+    pub frames: Vec<Frame>,
+    /// `[frames, state_dim]` and `[frames, action_dim]`, the dataset's units.
+    pub states: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub truth: Option<EpisodeTruth>,
+}
+
+/// What the evaluation of one embodiment is given.
+pub struct Setup<'a> {
+    pub embodiment: &'a str,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub horizon: usize,
+    pub chunks: usize,
+    pub seed: u64,
+    pub steps: Option<usize>,
+    pub guidance: Option<f32>,
+}
+
+impl Setup<'_> {
+    /// Per-chunk states `[chunks, S]` and actions `[chunks·horizon, A]` of episode `own` driven
+    /// by the motion of episode `by` (re-based on `own`'s start where actions are next states).
+    fn drive(&self, own: &Episode, by: &Episode) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
+        let (s, a, h) = (self.state_dim, self.action_dim, self.horizon);
+        let n = self.chunks * h;
+        let states: Vec<f32> = (0..self.chunks)
+            .flat_map(|c| by.states[c * h * s..(c * h + 1) * s].to_vec())
+            .collect();
+        let actions = by.actions[..n * a].to_vec();
+        if std::ptr::eq(own, by) || s != a {
+            return Ok((states, actions));
+        }
+        let (start, other) = (&own.states[..s], &by.states[..s]);
+        Ok((
+            rebase(&states, other, start)?,
+            rebase(&actions, other, start)?,
+        ))
+    }
+
+    fn spec(&self, ep: &Episode, state: Vec<f32>, actions: Vec<f32>, seed: u64) -> RolloutSpec {
+        RolloutSpec {
+            observation: ep.frames[0].clone(),
+            embodiment: self.embodiment.to_string(),
+            state,
+            actions,
+            chunks: self.chunks,
+            steps: self.steps,
+            guidance: self.guidance,
+            seed,
+        }
+    }
+}
+
+/// Mean capped frame PSNR between two equally long runs of frames.
+fn mean_psnr(a: &[Frame], b: &[Frame]) -> f64 {
+    let n = a.len().min(b.len()).max(1);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| psnr_frame(x, y).min(PSNR_CAP))
+        .sum::<f64>()
+        / n as f64
+}
+
+#[derive(Default)]
+struct TrackingSum {
+    frames: usize,
+    found: usize,
+    error: Summary,
+}
+
+impl TrackingSum {
+    fn add(&mut self, frame: &Frame, truth: &EpisodeTruth, t: usize) {
+        let template = &truth.templates[t];
+        if template.is_empty() {
+            return;
+        }
+        self.frames += 1;
+        match locate(frame, template).filter(|l| l.found) {
+            Some(l) => {
+                self.found += 1;
+                self.error.add(l.error(truth.effector[t]).min(MISSED_PX));
+            }
+            None => self.error.add(MISSED_PX),
+        }
+    }
+
+    fn finish(&self) -> Tracking {
+        Tracking {
+            found: self.found as f64 / self.frames.max(1) as f64,
+            error_px: self.error.aggregate(),
+        }
+    }
+}
+
+#[derive(Default, Clone)]
+struct ObjectSum {
+    frames: usize,
+    found: usize,
+    error: f64,
+}
+
+/// Scores generated videos of one embodiment; `generate` runs rollouts (a model in-process, a
+/// server, or in tests a constructed "model").
+pub fn score_videos(
+    setup: &Setup,
+    episodes: &[Episode],
+    mut generate: impl FnMut(Vec<RolloutSpec>) -> anyhow::Result<Vec<Vec<Frame>>>,
+) -> anyhow::Result<EmbodimentReport> {
+    let n = episodes.len();
+    if n < 2 {
+        bail!(
+            "{}: at least 2 episodes are needed (each is swapped with the next), got {n}",
+            setup.embodiment
+        );
+    }
+    let (h, k) = (setup.horizon, setup.chunks);
+    let mut specs = Vec::with_capacity(3 * n);
+    for (e, ep) in episodes.iter().enumerate() {
+        let partner = &episodes[(e + 1) % n];
+        let (s, a) = setup.drive(ep, ep)?;
+        specs.push(setup.spec(ep, s.clone(), a.clone(), setup.seed));
+        specs.push(setup.spec(ep, s, a, setup.seed + 1));
+        let (s, a) = setup.drive(ep, partner)?;
+        specs.push(setup.spec(ep, s, a, setup.seed));
+    }
+    let videos = generate(specs)?;
+    if videos.len() != 3 * n || videos.iter().any(|v| v.len() != k * h) {
+        bail!(
+            "the model returned {} videos of {:?} frames, expected {} of {}",
+            videos.len(),
+            videos.iter().map(Vec::len).collect::<Vec<_>>(),
+            3 * n,
+            k * h
+        );
+    }
+    let mut delta = Summary::default();
+    let mut per_chunk = vec![Summary::default(); k];
+    let (mut own_psnr, mut swap_psnr) = (Summary::default(), Summary::default());
+    let (mut swap_dist, mut seed_dist, mut seed_minus_swap) =
+        (Summary::default(), Summary::default(), Summary::default());
+    let (mut on_truth, mut own_track, mut swap_track) = (
+        TrackingSum::default(),
+        TrackingSum::default(),
+        TrackingSum::default(),
+    );
+    let mut objects = vec![ObjectSum::default(); k];
+    for (e, ep) in episodes.iter().enumerate() {
+        let (own, reseeded, swapped) = (&videos[3 * e], &videos[3 * e + 1], &videos[3 * e + 2]);
+        for c in 0..k {
+            let range = c * h..(c + 1) * h;
+            let truth = &ep.frames[1 + c * h..1 + (c + 1) * h];
+            let (o, r, s) = (
+                &own[range.clone()],
+                &reseeded[range.clone()],
+                &swapped[range],
+            );
+            let (po, ps) = (mean_psnr(truth, o), mean_psnr(truth, s));
+            own_psnr.add(po);
+            swap_psnr.add(ps);
+            delta.add(po - ps);
+            per_chunk[c].add(po - ps);
+            let (ds, dr) = (mean_psnr(o, s), mean_psnr(o, r));
+            swap_dist.add(ds);
+            seed_dist.add(dr);
+            seed_minus_swap.add(dr - ds);
+            let Some(t) = &ep.truth else { continue };
+            for i in 0..h {
+                let f = 1 + c * h + i;
+                on_truth.add(&ep.frames[f], t, f);
+                own_track.add(&o[i], t, f);
+                swap_track.add(&s[i], t, f);
+                if let Some((rx, ry)) = centroid(&ep.frames[f], t.colour) {
+                    objects[c].frames += 1;
+                    if let Some((x, y)) = centroid(&o[i], t.colour) {
+                        objects[c].found += 1;
+                        objects[c].error += (x - rx).hypot(y - ry);
+                    }
+                }
+            }
+        }
+    }
+    let with_truth = episodes.iter().any(|e| e.truth.is_some());
+    let effector = with_truth.then(|| {
+        let (own, swapped) = (own_track.finish(), swap_track.finish());
+        EffectorReport {
+            on_truth: on_truth.finish(),
+            own_over_swapped: own.error_px.mean / swapped.error_px.mean,
+            own,
+            swapped,
+        }
+    });
+    Ok(EmbodimentReport {
+        dataset: String::new(),
+        embodiment: setup.embodiment.to_string(),
+        episodes: n,
+        loss_gap: Vec::new(),
+        delta_psnr_db: delta.aggregate(),
+        delta_psnr_per_chunk_db: per_chunk.iter().map(Summary::aggregate).collect(),
+        psnr_own_db: own_psnr.aggregate(),
+        psnr_swapped_db: swap_psnr.aggregate(),
+        swap_distance_db: swap_dist.aggregate(),
+        seed_distance_db: seed_dist.aggregate(),
+        seed_minus_swap_db: seed_minus_swap.aggregate(),
+        effector,
+        object_per_chunk: if with_truth {
+            objects
+                .iter()
+                .map(|o| ObjectChunk {
+                    frames: o.frames,
+                    found: (o.frames > 0).then(|| o.found as f64 / o.frames as f64),
+                    error_px: (o.found > 0).then(|| o.error / o.found as f64),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
+    })
+}
+
+/// The action loss gap of `wm` on every (episode, chunk): the chunk's frames encoded as training
+/// sees them, fixed noise per chunk, own against swapped actions at each of [`GAP_TAUS`].
+pub fn loss_gaps(
+    wm: &WorldModel,
+    setup: &Setup,
+    episodes: &[Episode],
+) -> anyhow::Result<Vec<LossGap>> {
+    let n = episodes.len();
+    let (h, k) = (setup.horizon, setup.chunks);
+    let norm = wm.normalizer(setup.embodiment)?;
+    let g = wm.autoencoder.temporal_factor();
+    let device = wm.device().clone();
+    let mut own_chunks = ChunkBatch::new(h, g);
+    let mut swap_chunks = ChunkBatch::new(h, g);
+    let mut latents: Vec<Tensor<5>> = Vec::new();
+    for (e, ep) in episodes.iter().enumerate() {
+        let (so, ao) = setup.drive(ep, ep)?;
+        let (ss, asw) = setup.drive(ep, &episodes[(e + 1) % n])?;
+        let (a, s) = (setup.action_dim, setup.state_dim);
+        for c in 0..k {
+            let clip: Vec<&Frame> = ep.frames[c * h..=(c + 1) * h].iter().collect();
+            latents.push(
+                wm.autoencoder
+                    .encode(frames_to_tensor(&clip, &device).unsqueeze_dim(0)),
+            );
+            for (batch, states, actions) in
+                [(&mut own_chunks, &so, &ao), (&mut swap_chunks, &ss, &asw)]
+            {
+                let (state, acts) = wm.unify(
+                    norm,
+                    &states[c * s..(c + 1) * s],
+                    &actions[c * h * a..(c + 1) * h * a],
+                )?;
+                batch.push(&acts, &state, norm.embodiment_id);
+            }
+        }
+    }
+    let latents = Tensor::cat(latents, 0);
+    let [b, t, ch, lh, lw] = latents.dims();
+    let mut rng = Rng::derive(setup.seed, "controllability-gap-noise", 0);
+    let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
+        .map(|_| rng.normal() as f32)
+        .collect();
+    let noise = Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), &device);
+    GAP_TAUS
+        .iter()
+        .map(|&tau| {
+            let own = wm.chunk_losses(latents.clone(), &own_chunks, tau, noise.clone())?;
+            let swapped = wm.chunk_losses(latents.clone(), &swap_chunks, tau, noise.clone())?;
+            let (mut go, mut gs, mut gap) =
+                (Summary::default(), Summary::default(), Summary::default());
+            for (o, s) in own.iter().zip(&swapped) {
+                go.add(*o);
+                gs.add(*s);
+                gap.add(s - o);
+            }
+            Ok(LossGap {
+                tau,
+                gap: gap.aggregate(),
+                own: go.aggregate(),
+                swapped: gs.aggregate(),
+            })
+        })
+        .collect()
+}
+
+/// The first `n` episodes of a dataset, each checked to be long enough for the rollouts.
+fn load_episodes(
+    path: &Path,
+    n: usize,
+    need_frames: usize,
+) -> anyhow::Result<(String, Vec<Episode>)> {
+    let ds = LeRobotDataset::open(path)?;
+    let robot = ds.info.robot_type.clone().unwrap_or_default();
+    let embodiment = Registry::builtin()
+        .resolve(&robot)
+        .with_context(|| format!("{}: robot_type `{robot}`", path.display()))?
+        .name
+        .clone();
+    let tabletop = Tabletop::open(path)?;
+    let key = ds
+        .info
+        .video_keys()
+        .next()
+        .map(str::to_string)
+        .with_context(|| format!("{}: the dataset has no video", path.display()))?;
+    let count = ds.episodes.len().min(n);
+    let mut out = Vec::with_capacity(count);
+    for meta in ds.episodes.iter().take(count) {
+        let ep = LoadedEpisode::load(&ds, meta.episode_index, &key)?;
+        if ep.frames.len() < need_frames {
+            bail!(
+                "{}: episode {} has {} frames; --chunks needs {need_frames} (the first frame and \
+                 the chunks' frames)",
+                path.display(),
+                ep.episode.index,
+                ep.frames.len()
+            );
+        }
+        let truth = match &tabletop {
+            Some(t) => Some(t.truth(ep.episode.index, &ep.episode.state)?),
+            None => None,
+        };
+        out.push(Episode {
+            states: ep.episode.state.clone(),
+            actions: ep.episode.action.clone(),
+            frames: ep.frames,
+            truth,
+        });
+    }
+    Ok((embodiment, out))
+}
+
+pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
+    if args.episodes < 2 || args.chunks == 0 {
+        bail!("--episodes must be at least 2 and --chunks positive");
+    }
+    let (mut generator, model) = match (&args.checkpoint, &args.server) {
+        (Some(dir), _) => {
+            let device = crate::device::device(&args.device)?;
+            let wm = WorldModel::load(dir, &device)
+                .with_context(|| format!("--checkpoint {}", dir.display()))?;
+            (Generator::Local(Box::new(wm)), dir.display().to_string())
+        }
+        (None, Some(url)) => (Generator::remote(url)?, url.clone()),
+        (None, None) => bail!("give --checkpoint or --server"),
+    };
+    let info = generator.info()?;
+    let horizon = info.horizon;
+    let mut report = ControllabilityReport {
+        model,
+        chunks: args.chunks,
+        frames_per_chunk: horizon,
+        seed: args.seed,
+        steps: args.steps,
+        guidance: args.guidance,
+        embodiments: Vec::new(),
+    };
+    for path in &args.data {
+        let (embodiment, episodes) = load_episodes(path, args.episodes, 1 + args.chunks * horizon)?;
+        let e = generator.embodiment(&embodiment).with_context(|| {
+            format!(
+                "{}: the model does not serve its embodiment",
+                path.display()
+            )
+        })?;
+        if let Some(f) = episodes.first().and_then(|e| e.frames.first()) {
+            let (w, h) = f.dimensions();
+            if (w as usize, h as usize) != (info.width, info.height) {
+                bail!(
+                    "{}: frames are {w}x{h}, the model generates {}x{}",
+                    path.display(),
+                    info.width,
+                    info.height
+                );
+            }
+        }
+        let setup = Setup {
+            embodiment: &embodiment,
+            state_dim: e.0,
+            action_dim: e.1,
+            horizon,
+            chunks: args.chunks,
+            seed: args.seed,
+            steps: args.steps,
+            guidance: args.guidance,
+        };
+        eprintln!(
+            "{}: {} episodes × {} chunks of {embodiment}",
+            path.display(),
+            episodes.len(),
+            args.chunks
+        );
+        let mut r = score_videos(&setup, &episodes, |specs| generator.rollout(specs))?;
+        if let Generator::Local(wm) = &generator {
+            r.loss_gap = loss_gaps(wm, &setup, &episodes)?;
+        }
+        r.dataset = path.display().to_string();
+        print_summary(&r);
+        report.embodiments.push(r);
+    }
+    let json = serde_json::to_string_pretty(&report)? + "\n";
+    match &args.out {
+        Some(p) => crate::write_atomic(p, json.as_bytes())?,
+        None => print!("{json}"),
+    }
+    Ok(())
+}
+
+fn print_summary(r: &EmbodimentReport) {
+    let s = |a: &Aggregate| format!("{:.2} ± {:.2}", a.mean, a.ci95);
+    eprintln!("  {}", r.embodiment);
+    for g in &r.loss_gap {
+        eprintln!(
+            "    loss gap at τ {:.1}: {:.5} ± {:.5} (own {:.4}, swapped {:.4})",
+            g.tau, g.gap.mean, g.gap.ci95, g.own.mean, g.swapped.mean
+        );
+    }
+    eprintln!(
+        "    ΔPSNR own − swapped {} dB (own {} dB, swapped {} dB)",
+        s(&r.delta_psnr_db),
+        s(&r.psnr_own_db),
+        s(&r.psnr_swapped_db)
+    );
+    eprintln!(
+        "    swap distance {} dB, seed distance {} dB, seed − swap {} dB",
+        s(&r.swap_distance_db),
+        s(&r.seed_distance_db),
+        s(&r.seed_minus_swap_db)
+    );
+    if let Some(e) = &r.effector {
+        eprintln!(
+            "    effector error: own {} px (found {:.1}%), swapped {} px (found {:.1}%), ratio {:.2}; locator on the dataset's frames {} px (found {:.1}%)",
+            s(&e.own.error_px),
+            100.0 * e.own.found,
+            s(&e.swapped.error_px),
+            100.0 * e.swapped.found,
+            e.own_over_swapped,
+            s(&e.on_truth.error_px),
+            100.0 * e.on_truth.found
+        );
+    }
+    for (c, o) in r.object_per_chunk.iter().enumerate() {
+        eprintln!(
+            "    chunk {c}: object found {} of {} frames, {}",
+            o.found.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
+            o.frames,
+            o.error_px.map_or("-".into(), |e| format!("{e:.2} px"))
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A one-dimensional world: the state is a dot's column, each action the next column.
+    fn dot_frame(x: f32) -> Frame {
+        Frame::from_fn(16, 16, |px, _| {
+            let d = (px as f32 - x).abs();
+            let v = (255.0 * (1.0 - d / 2.0).max(0.0)) as u8;
+            image::Rgb([v, v / 2, 255 - v])
+        })
+    }
+
+    fn episode(start: f32, speed: f32, len: usize) -> Episode {
+        let pos: Vec<f32> = (0..len).map(|t| start + speed * t as f32).collect();
+        Episode {
+            frames: pos.iter().map(|&p| dot_frame(p)).collect(),
+            states: pos.clone(),
+            actions: (0..len).map(|t| start + speed * (t + 1) as f32).collect(),
+            truth: None,
+        }
+    }
+
+    fn setup() -> Setup<'static> {
+        Setup {
+            embodiment: "dot",
+            state_dim: 1,
+            action_dim: 1,
+            horizon: 4,
+            chunks: 2,
+            seed: 0,
+            steps: None,
+            guidance: None,
+        }
+    }
+
+    fn episodes() -> Vec<Episode> {
+        vec![
+            episode(3.0, 0.8, 9),
+            episode(12.0, -0.9, 9),
+            episode(6.0, 0.3, 9),
+        ]
+    }
+
+    #[test]
+    fn the_true_simulator_scores_the_maximum_and_a_copying_model_zero() {
+        let eps = episodes();
+        // The simulator itself: renders the dot where the actions put it.
+        let oracle = score_videos(&setup(), &eps, |specs| {
+            Ok(specs
+                .iter()
+                .map(|s| s.actions.iter().map(|&a| dot_frame(a)).collect())
+                .collect())
+        })
+        .unwrap();
+        assert_eq!(oracle.psnr_own_db.mean, PSNR_CAP);
+        assert!(
+            oracle.delta_psnr_db.mean > 50.0,
+            "{:?}",
+            oracle.delta_psnr_db
+        );
+        assert!(oracle.delta_psnr_db.mean - oracle.delta_psnr_db.ci95 > 0.0);
+        // Deterministic: the seeds agree, the swap moves the video.
+        assert_eq!(oracle.seed_distance_db.mean, PSNR_CAP);
+        assert!(oracle.seed_minus_swap_db.mean > 50.0);
+
+        // A model that ignores its actions and repeats the observation.
+        let copy = score_videos(&setup(), &eps, |specs| {
+            Ok(specs
+                .iter()
+                .map(|s| vec![s.observation.clone(); 8])
+                .collect())
+        })
+        .unwrap();
+        assert_eq!(copy.delta_psnr_db.mean, 0.0);
+        assert_eq!(copy.seed_minus_swap_db.mean, 0.0);
+        assert!(copy.effector.is_none() && copy.object_per_chunk.is_empty());
+    }
+
+    #[test]
+    fn swapped_motion_keeps_the_start_and_takes_the_others_steps() {
+        let eps = episodes();
+        let (states, actions) = setup().drive(&eps[0], &eps[1]).unwrap();
+        // Episode 1 moves by −0.9 per step from 12; re-based on episode 0's start 3.
+        assert!((actions[0] - (3.0 - 0.9)).abs() < 1e-5, "{actions:?}");
+        assert!((states[1] - (3.0 - 0.9 * 4.0)).abs() < 1e-5, "{states:?}");
+        let (s, a) = setup().drive(&eps[0], &eps[0]).unwrap();
+        assert_eq!(
+            (s, a),
+            (vec![3.0, 3.0 + 0.8 * 4.0], eps[0].actions[..8].to_vec())
+        );
+    }
+
+    #[test]
+    fn too_few_episodes_or_wrong_lengths_are_refused() {
+        let eps = episodes();
+        let e = score_videos(&setup(), &eps[..1], |_| Ok(Vec::new())).unwrap_err();
+        assert!(e.to_string().contains("at least 2 episodes"), "{e}");
+        let e = score_videos(&setup(), &eps, |specs| {
+            Ok(specs
+                .iter()
+                .map(|s| vec![s.observation.clone(); 3])
+                .collect())
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("expected 9 of 8"), "{e}");
+    }
+}
