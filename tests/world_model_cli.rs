@@ -174,7 +174,25 @@ fn train_world_models_and_run_the_demos() {
     let weights = |d: &str| tensor_bytes(&Path::new(d).join("model.safetensors"));
     assert_eq!(weights(&a), weights(&b), "resumed run differs");
     assert_ne!(weights(&a), weights(&c), "fresh moments changed nothing");
-    assert_eq!(train("raw", &raw, "1", &[]), ExitCode::SUCCESS);
+    // The raw model trains with context noise augmentation; its rollouts use the level asked.
+    let noise = ["--context-noise", "0.5", "--sample-context-noise", "0.1"];
+    assert_eq!(train("raw", &raw, "1", &noise), ExitCode::SUCCESS);
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(&raw).join("config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            cfg["train_context_noise"].as_f64(),
+            cfg["context_noise"].as_f64()
+        ),
+        (Some(0.5), Some(0.1))
+    );
+    let bad_noise = ["--context-noise", "1.5"];
+    assert_eq!(
+        train("raw", &p("wm_noise_bad"), "1", &bad_noise),
+        ExitCode::FAILURE
+    );
     // New unit checkpoints standardise UniT's features and also feed them to AdaLN.
     let cfg: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(Path::new(&unit).join("config.json")).unwrap(),

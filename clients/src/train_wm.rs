@@ -24,7 +24,7 @@ use wmunit_model::wm::condition::raw_features;
 use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
-use wmunit_model::wm::train::{ema_update, flow_matching_loss};
+use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, UnitFeatures,
     WmConfig, WorldModel,
@@ -98,6 +98,13 @@ pub struct WmArgs {
     /// Continue from `--out`'s last checkpoint: weights, EMA, step and AdamW's moments.
     #[arg(long)]
     resume: bool,
+    /// Context noise augmentation: noise the conditioning latent to a level σ ~ U(0, MAX) per
+    /// sample, given to the DiT as its frame time (GameNGen); 0 keeps it clean.
+    #[arg(long, default_value_t = 0.0)]
+    context_noise: f64,
+    /// The context noise level rollouts of the checkpoint use (0 = clean).
+    #[arg(long, default_value_t = 0.0)]
+    sample_context_noise: f64,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -494,6 +501,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 default_chunks: 10,
                 max_chunks: 64,
                 unit_features,
+                train_context_noise: args.context_noise,
+                context_noise: args.sample_context_noise,
             }
         }
     };
@@ -639,7 +648,17 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         let latents =
             Tensor::<5>::from_data(TensorData::new(latents, [n, lat + 1, c, lh, lw]), &device);
         let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), &device);
-        let loss = flow_matching_loss(&model, latents, &cond_in, &tau, noise);
+        let context = (config.train_context_noise > 0.0).then(|| {
+            let sigma = config.train_context_noise;
+            let eps: Vec<f32> = (0..n * per).map(|_| rng.normal() as f32).collect();
+            ContextNoise {
+                tau: (0..n).map(|_| 1.0 - sigma * rng.uniform()).collect(),
+                noise: Tensor::<5>::from_data(TensorData::new(eps, [n, 1, c, lh, lw]), &device),
+            }
+        });
+        let loss =
+            flow_matching_losses_with(&model, latents, &cond_in, &tau, noise, context.as_ref())
+                .mean();
         loss_sum += f64::from(loss.clone().into_scalar::<f32>());
         loss_n += 1;
         let grads = GradientsParams::from_grads(loss.backward(), &model);

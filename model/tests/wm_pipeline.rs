@@ -279,3 +279,19 @@ fn one_state_is_carried_forward_through_the_actions() {
     assert_eq!(got, with(derived));
     assert_ne!(got, with(reused), "the derived states must matter");
 }
+
+#[test]
+fn context_noise_is_seeded_and_changes_the_rollout() {
+    let device = Device::flex();
+    let mut wm = tiny_model(CondMode::Raw, &device).unwrap();
+    let go = |wm: &WorldModel| {
+        wm.rollout(vec![spec(wm, "tabletop_human", 2, 5)], |_, _, _| {})
+            .unwrap()
+            .remove(0)
+    };
+    let clean = go(&wm);
+    wm.config.context_noise = 0.3;
+    let noised = go(&wm);
+    assert_eq!(noised, go(&wm), "same seed, same frames");
+    assert_ne!(clean, noised, "the context level reaches the model");
+}

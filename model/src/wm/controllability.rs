@@ -9,7 +9,7 @@ use super::condition::ChunkBatch;
 use super::error::WmError;
 use super::flow::{interpolate, target_velocity};
 use super::pipeline::WorldModel;
-use super::rollout::frame_times;
+use super::rollout::frame_times_from;
 
 /// Another episode's motion re-based on this episode's start: `a′_t = s₀ + a_j,t − s_j,0`, for
 /// embodiments whose actions are the next state (same layout as the state). `rows` holds the
@@ -67,14 +67,25 @@ impl WorldModel {
             &vec![true; b],
             &device,
         )?;
-        let x0 = latents.clone().narrow(1, 0, 1);
+        let mut x0 = latents.clone().narrow(1, 0, 1);
+        // The conditioning latent as rollouts give it: noised to the checkpoint's sampling
+        // level (fixed draws, so own and swapped actions see the same context).
+        let sigma = self.config.context_noise;
+        if sigma > 0.0 {
+            let mut rng = wmunit_data::rng::Rng::derive(0, "chunk-loss-context-noise", 0);
+            let shape = x0.dims();
+            let n: usize = shape.iter().product();
+            let eps: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+            let eps = Tensor::<5>::from_data(TensorData::new(eps, shape), &device);
+            x0 = x0 * (1.0 - sigma) + eps * sigma;
+        }
         let future = latents.narrow(1, 1, l);
         let taus = Tensor::<1>::from_data(TensorData::new(vec![tau as f32; b], [b]), &device);
         let noisy = interpolate(future.clone(), noise.clone(), taus);
         let v = self
             .dit_forward(
                 Tensor::cat(vec![x0, noisy], 1),
-                frame_times(&vec![tau; b], l, &device),
+                frame_times_from(&vec![1.0 - sigma; b], &vec![tau; b], l, &device),
                 &cond,
             )
             .narrow(1, 1, l);

@@ -65,6 +65,13 @@ pub struct WmConfig {
     /// How UniT features enter the DiT (modes with a tokenizer).
     #[serde(default)]
     pub unit_features: UnitFeatures,
+    /// Context noise augmentation (GameNGen): in training the conditioning latent is noised to
+    /// a level σ ~ U(0, `train_context_noise`) given to the DiT as its frame time 1 − σ; rollouts
+    /// noise it to `context_noise` (0 = clean, as models trained without it).
+    #[serde(default)]
+    pub train_context_noise: f64,
+    #[serde(default)]
+    pub context_noise: f64,
 }
 
 fn one() -> f64 {
@@ -179,6 +186,14 @@ impl WorldModel {
                 "the DiT expects {} latent channels, the autoencoder makes {}",
                 config.dit.latent_channels, autoencoder.config.latent_channels
             ));
+        }
+        for (name, sigma) in [
+            ("train_context_noise", config.train_context_noise),
+            ("context_noise", config.context_noise),
+        ] {
+            if !(0.0..1.0).contains(&sigma) {
+                return bad(format!("{name} must be in [0, 1), got {sigma}"));
+            }
         }
         if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
             return bad("horizon, sampler steps and max_chunks must be positive".into());

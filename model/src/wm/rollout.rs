@@ -231,8 +231,20 @@ impl WorldModel {
         let mut noise = Vec::with_capacity(n * lat * per);
         let mut chunks = ChunkBatch::new(hz, g);
         let mut weights = Vec::with_capacity(n);
+        // Context noise (for models trained with it): the conditioning latent is sampled at
+        // τ₀ = 1 − σ, drawn from the rollout's own generator.
+        let sigma = self.config.context_noise;
         for r in group.iter_mut() {
-            x0.extend_from_slice(&r.latent);
+            if sigma > 0.0 {
+                let rng = &mut r.rng;
+                x0.extend(
+                    r.latent
+                        .iter()
+                        .map(|&z| ((1.0 - sigma) * f64::from(z) + sigma * rng.normal()) as f32),
+                );
+            } else {
+                x0.extend_from_slice(&r.latent);
+            }
             noise.extend((0..lat * per).map(|_| r.rng.normal() as f32));
             let (actions, state) = &r.chunks[r.done];
             chunks.push(actions, state, r.embodiment_id);
@@ -317,7 +329,12 @@ impl WorldModel {
     ) -> Tensor<5> {
         let lat = self.latent_frames();
         let input = Tensor::cat(vec![x0, x], 1);
-        let times = frame_times(&vec![tau; rows], lat, self.device());
+        let times = frame_times_from(
+            &vec![1.0 - self.config.context_noise; rows],
+            &vec![tau; rows],
+            lat,
+            self.device(),
+        );
         self.dit_forward(input, times, cond).narrow(1, 1, lat)
     }
 
@@ -373,9 +390,20 @@ impl WorldModel {
 /// Per-latent-frame times `[rows, 1 + frames]` for one τ per row: the conditioning frame is clean
 /// (τ = 1).
 pub fn frame_times(tau: &[f64], frames: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    frame_times_from(&vec![1.0; tau.len()], tau, frames, device)
+}
+
+/// [`frame_times`] with the conditioning frame at its own time per row (below 1 when it was
+/// noised: context noise augmentation).
+pub fn frame_times_from(
+    context_tau: &[f64],
+    tau: &[f64],
+    frames: usize,
+    device: &burn::tensor::Device,
+) -> Tensor<2> {
     let mut t = Vec::with_capacity(tau.len() * (frames + 1));
-    for &x in tau {
-        t.push(1.0f32);
+    for (&c, &x) in context_tau.iter().zip(tau) {
+        t.push(c as f32);
         t.extend(std::iter::repeat_n(x as f32, frames));
     }
     Tensor::from_data(TensorData::new(t, [tau.len(), frames + 1]), device)

@@ -122,6 +122,8 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         default_chunks: 3,
         max_chunks: 8,
         unit_features: Default::default(),
+        train_context_noise: 0.0,
+        context_noise: 0.0,
     }
 }
 

@@ -9,7 +9,7 @@ use burn::tensor::{Tensor, TensorData};
 
 use super::dit::{Dit, DitCondition};
 use super::flow::{interpolate, target_velocity};
-use super::rollout::frame_times;
+use super::rollout::frame_times_from;
 
 /// `‖v(X^τ, τ) − (X − ε)‖²` averaged over the generated frames. `latents [B, 1 + L, C, h, w]`
 /// are clean, `noise [B, L, C, h, w]`, one `tau` per sample.
@@ -32,10 +32,37 @@ pub fn flow_matching_losses(
     tau: &[f64],
     noise: Tensor<5>,
 ) -> Tensor<1> {
+    flow_matching_losses_with(dit, latents, cond, tau, noise, None)
+}
+
+/// The conditioning latent noised to its own time per sample (context noise augmentation):
+/// `X₀^τ₀ = τ₀·X₀ + (1 − τ₀)·ε₀` with `noise [B, 1, C, h, w]`.
+pub struct ContextNoise {
+    pub tau: Vec<f64>,
+    pub noise: Tensor<5>,
+}
+
+/// [`flow_matching_losses`] with an optionally noised conditioning latent.
+pub fn flow_matching_losses_with(
+    dit: &Dit,
+    latents: Tensor<5>,
+    cond: &DitCondition,
+    tau: &[f64],
+    noise: Tensor<5>,
+    context: Option<&ContextNoise>,
+) -> Tensor<1> {
     let [b, t, ..] = latents.dims();
     let hz = t - 1;
     let device = latents.device();
     let x0 = latents.clone().narrow(1, 0, 1);
+    let (x0, context_tau) = match context {
+        Some(c) => {
+            let t0: Vec<f32> = c.tau.iter().map(|&x| x as f32).collect();
+            let t0 = Tensor::<1>::from_data(TensorData::new(t0, [b]), &device);
+            (interpolate(x0, c.noise.clone(), t0), c.tau.clone())
+        }
+        None => (x0, vec![1.0; b]),
+    };
     let future = latents.narrow(1, 1, hz);
     let taus: Vec<f32> = tau.iter().map(|&x| x as f32).collect();
     let tau_rows = Tensor::<1>::from_data(TensorData::new(taus, [b]), &device);
@@ -43,7 +70,7 @@ pub fn flow_matching_losses(
     let v = dit
         .forward(
             Tensor::cat(vec![x0, noisy], 1),
-            frame_times(tau, hz, &device),
+            frame_times_from(&context_tau, tau, hz, &device),
             cond,
         )
         .narrow(1, 1, hz);
@@ -102,9 +129,28 @@ mod tests {
             context: None,
             per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
         };
-        let loss =
-            flow_matching_loss(m.dit(), latents, &cond, &[0.2, 0.9], noise).into_scalar::<f32>();
+        let loss = flow_matching_loss(m.dit(), latents.clone(), &cond, &[0.2, 0.9], noise.clone())
+            .into_scalar::<f32>();
         assert!(loss.is_finite() && loss > 0.0, "{loss}");
+        // A context left at τ₀ = 1 is the clean context; a noised one changes the loss.
+        let context = |t0: f64| ContextNoise {
+            tau: vec![t0; 2],
+            noise: Tensor::random([2, 1, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device),
+        };
+        let with = |t0: f64| {
+            flow_matching_losses_with(
+                m.dit(),
+                latents.clone(),
+                &cond,
+                &[0.2, 0.9],
+                noise.clone(),
+                Some(&context(t0)),
+            )
+            .mean()
+            .into_scalar::<f32>()
+        };
+        assert!((with(1.0) - loss).abs() < 1e-6);
+        assert!((with(0.5) - loss).abs() > 1e-6);
 
         let a = m.dit().patch_in.weight.val();
         let zero = m.dit().clone().map(&mut Zero);
