@@ -15,7 +15,7 @@ use clap::Args;
 use serde::Serialize;
 use wmunit_model::wm::Autoencoder;
 
-use wmunit_metrics::weights::weights_dir;
+use wmunit_metrics::weights::shipped;
 
 use crate::bench::median_ms;
 
@@ -62,10 +62,11 @@ pub fn run(args: AutoencoderBenchArgs) -> anyhow::Result<()> {
         .and_then(|(h, w)| Some((h.parse::<usize>().ok()?, w.parse::<usize>().ok()?)))
         .ok_or_else(|| anyhow::anyhow!("--size `{}`: expected HxW, e.g. 64x64", args.size))?;
     let checkpoints = if args.checkpoint.is_empty() {
-        let root = weights_dir();
         vec![
-            root.join("autoencoder-tabletop"),
-            root.join("wm-unit-tabletop").join("autoencoder"),
+            shipped("autoencoder-tabletop").map_err(anyhow::Error::msg)?,
+            shipped("wm-unit-tabletop")
+                .map_err(anyhow::Error::msg)?
+                .join("autoencoder"),
         ]
     } else {
         args.checkpoint.clone()

@@ -18,7 +18,7 @@ use wmunit_metrics::frechet::Covariance;
 use wmunit_metrics::fvd::{FvdAccumulator, video_features};
 use wmunit_metrics::i3d::{FEATURE_DIM, I3d};
 use wmunit_metrics::psnr::psnr_frame;
-use wmunit_model::unit::alexnet::weights_dir;
+use wmunit_metrics::weights::shipped;
 use wmunit_model::wm::rollout::frame_times;
 use wmunit_model::wm::{DitCondition, RolloutSpec, WorldModel};
 use wmunit_video::Video;
@@ -162,10 +162,10 @@ fn held_out_spec(
 }
 
 pub fn run(args: RolloutBenchArgs) -> anyhow::Result<()> {
-    let dir = args
-        .checkpoint
-        .clone()
-        .unwrap_or_else(|| weights_dir().join("wm-unit-tabletop"));
+    let dir = match args.checkpoint.clone() {
+        Some(d) => d,
+        None => shipped("wm-unit-tabletop").map_err(anyhow::Error::msg)?,
+    };
     let device = Device::flex();
     let wm = WorldModel::load(&dir, &device)
         .with_context(|| format!("cannot load {}", dir.display()))?;

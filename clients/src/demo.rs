@@ -18,7 +18,7 @@ use wmunit_data::tabletop::{Config, Kind, Split, generate};
 use wmunit_metrics::epe::epe_video;
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
-use wmunit_model::unit::alexnet::weights_dir;
+use wmunit_metrics::weights::shipped;
 use wmunit_model::wm::{RolloutSpec, WorldModel};
 use wmunit_video::{Frame, Video, write_video};
 
@@ -97,7 +97,10 @@ struct Score {
 }
 
 fn load(dir: Option<&Path>, default: &str) -> anyhow::Result<WorldModel> {
-    let dir = dir.map_or_else(|| weights_dir().join(default), Path::to_path_buf);
+    let dir = match dir {
+        Some(d) => d.to_path_buf(),
+        None => shipped(default).map_err(anyhow::Error::msg)?,
+    };
     WorldModel::load(&dir, &Device::flex())
         .with_context(|| format!("cannot load the world model at {}", dir.display()))
 }

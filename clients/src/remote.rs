@@ -2,10 +2,9 @@
 //! `wmunit eval --server` and `wmunit bench serve`.
 
 use std::io::Cursor;
-use std::time::Duration;
 
 use anyhow::{Context, bail};
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use wmunit_proto::v1 as pb;
 use wmunit_proto::v1::world_model_client::WorldModelClient;
 use wmunit_server::convert::decode_frames;
@@ -78,15 +77,10 @@ pub struct Chunk {
 }
 
 impl Remote {
-    /// Connects to `url` (`http://host:port`) and asks for the model's info.
+    /// Connects to `url` (`http://host:port`, or `dns:///host:port` to balance over every
+    /// address of a name, see [`crate::target`]) and asks for the model's info.
     pub async fn connect(url: &str) -> anyhow::Result<Remote> {
-        let endpoint = Endpoint::from_shared(url.to_string())
-            .with_context(|| format!("`{url}` is not a server URL (expected http://host:port)"))?
-            .connect_timeout(Duration::from_secs(10));
-        let channel = endpoint
-            .connect()
-            .await
-            .with_context(|| format!("cannot connect to the world-model server at {url}"))?;
+        let channel = crate::target::channel(url).await?;
         let mut client = WorldModelClient::new(channel)
             .max_decoding_message_size(256 << 20)
             .max_encoding_message_size(256 << 20);

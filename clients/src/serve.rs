@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use tracing::info;
+use tracing::{info, warn};
 use wmunit_model::wm::WorldModel;
 use wmunit_server::{Limits, ServerConfig};
 
@@ -49,6 +49,9 @@ pub struct ServeArgs {
     /// Seconds in-flight rollouts may run on after SIGTERM/ctrl-c before they are cancelled.
     #[arg(long, default_value_t = 30.0)]
     shutdown_grace_s: f64,
+    /// Also serve Prometheus metrics (HTTP `GET /metrics`) on this address, e.g. 0.0.0.0:9090.
+    #[arg(long)]
+    metrics_addr: Option<SocketAddr>,
 }
 
 pub fn load_model(checkpoint: &Path, device_name: &str) -> anyhow::Result<WorldModel> {
@@ -110,6 +113,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             ..Limits::default()
         },
         shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
+        metrics_addr: args.metrics_addr,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -120,6 +124,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot listen on {}", args.addr))?;
         let addr = listener.local_addr()?;
         info!(%addr, max_batch = config.max_batch, max_queue = config.max_queue, "serving wmunit.v1.WorldModel");
+        if !addr.ip().is_loopback() {
+            warn!(%addr, "listening beyond this machine in plaintext and without authentication: \
+                anyone who reaches the port can use the service; keep it behind a private network \
+                or a proxy that terminates TLS");
+        }
         // Scripts read this line to find the port when --addr has port 0.
         eprintln!("listening on {addr}");
         wmunit_server::serve(model, config, listener, shutdown_signal()).await?;

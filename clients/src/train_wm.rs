@@ -105,6 +105,14 @@ pub struct WmArgs {
     /// The context noise level rollouts of the checkpoint use (0 = clean).
     #[arg(long, default_value_t = 0.0)]
     sample_context_noise: f64,
+    /// Give every frame's tokens the context frame's patch at the same place (channel
+    /// concatenation of the context, as DIAMOND does), so the unchanged scene is a local copy.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    context_input: bool,
+    /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
+    /// its change from the context relative to the sample's mean change (0 = plain loss).
+    #[arg(long, default_value_t = 0.0)]
+    moving_weight: f64,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -481,6 +489,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     context_dim,
                     frame_cond_dim,
                     rope_theta: 10_000.0,
+                    context_input: args.context_input,
                 },
                 height: h as usize,
                 width: w as usize,
@@ -503,6 +512,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 unit_features,
                 train_context_noise: args.context_noise,
                 context_noise: args.sample_context_noise,
+                train_moving_weight: args.moving_weight,
             }
         }
     };
@@ -656,9 +666,16 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 noise: Tensor::<5>::from_data(TensorData::new(eps, [n, 1, c, lh, lw]), &device),
             }
         });
-        let loss =
-            flow_matching_losses_with(&model, latents, &cond_in, &tau, noise, context.as_ref())
-                .mean();
+        let loss = flow_matching_losses_with(
+            &model,
+            latents,
+            &cond_in,
+            &tau,
+            noise,
+            context.as_ref(),
+            config.train_moving_weight,
+        )
+        .mean();
         loss_sum += f64::from(loss.clone().into_scalar::<f32>());
         loss_n += 1;
         let grads = GradientsParams::from_grads(loss.backward(), &model);

@@ -85,6 +85,8 @@ pub struct Dims {
 pub struct CpuDit {
     pub dims: Dims,
     pub patch_in: Linear,
+    /// The context frame's patches, added to every frame's tokens at the same place.
+    pub context_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
     pub context_embed: Option<Mlp>,
@@ -219,6 +221,19 @@ impl CpuDit {
             patches[patch] = input.latents[latent]
         });
         let mut x = self.patch_in.apply(&patches);
+        if let Some(ci) = &self.context_in {
+            // Frame 0's token rows of each sample, mapped once and added to all its frames.
+            for sample in 0..b {
+                let rows0 = sample * s;
+                let ctx = ci.apply(&patches[rows0 * pd..(rows0 + hw) * pd]);
+                for frame in 0..t {
+                    let start = (rows0 + frame * hw) * d;
+                    for (v, &c) in x[start..start + hw * d].iter_mut().zip(&ctx) {
+                        *v += c;
+                    }
+                }
+            }
+        }
 
         // e_t = SiLU(MLP(sin(τ_t)) [+ MLP(raw_t)]), one row per (sample, frame).
         let half = TIME_FEATURES / 2;

@@ -9,7 +9,7 @@
 
 use crate::error::{Result, invalid};
 use crate::pool::max_pool3d;
-use crate::weights::{WeightFile, weights_dir};
+use crate::weights::{WeightFile, shipped_file};
 use burn::tensor::module::{conv3d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions, PadMode};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -265,7 +265,7 @@ const BLOCKS: [(&str, usize, [usize; 6], Pool); 9] = [
 impl I3d {
     /// Loads the shipped weights.
     pub fn new(device: &Device) -> Result<I3d> {
-        I3d::load(&weights_dir().join("i3d_kinetics400.safetensors"), device)
+        I3d::load(&shipped_file("i3d_kinetics400.safetensors")?, device)
     }
 
     pub fn load(path: &Path, device: &Device) -> Result<I3d> {

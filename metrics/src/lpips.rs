@@ -8,7 +8,7 @@
 
 use crate::error::{Result, invalid};
 use crate::pair::check_pair;
-use crate::weights::{WeightFile, weights_dir};
+use crate::weights::{WeightFile, shipped_file};
 use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -80,7 +80,7 @@ pub struct Lpips {
 impl Lpips {
     /// Loads the shipped weights.
     pub fn new(device: &Device) -> Result<Lpips> {
-        Lpips::load(&weights_dir().join("lpips_alex.safetensors"), device)
+        Lpips::load(&shipped_file("lpips_alex.safetensors")?, device)
     }
 
     pub fn load(path: &Path, device: &Device) -> Result<Lpips> {

@@ -5,15 +5,62 @@ use crate::error::{MetricError, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::{Path, PathBuf};
 
-/// Where shipped weights are found: `$WMUNIT_WEIGHTS_DIR` if set, else the repository's
-/// `weights/` folder this crate was built from.
-pub fn weights_dir() -> PathBuf {
-    match std::env::var_os("WMUNIT_WEIGHTS_DIR") {
-        Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR"))
+/// The folders searched for shipped weights, in order. `$WMUNIT_WEIGHTS_DIR` alone when it is
+/// set (an explicit choice is never second-guessed); otherwise `weights/` beside the executable
+/// (a container or an unpacked release), `share/wmunit/weights` under the executable's prefix
+/// (`bin/../share/...`, an installed binary), and last the source tree this crate was built
+/// from (a `cargo run` in a clone).
+pub fn weights_dirs() -> Vec<PathBuf> {
+    if let Some(dir) = std::env::var_os("WMUNIT_WEIGHTS_DIR") {
+        return vec![PathBuf::from(dir)];
+    }
+    let mut dirs = Vec::new();
+    if let Some(bin) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        dirs.push(bin.join("weights"));
+        dirs.push(bin.join("..").join("share").join("wmunit").join("weights"));
+    }
+    dirs.push(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("..")
             .join("weights"),
+    );
+    dirs
+}
+
+/// The first of [`weights_dirs`] that holds `name` (a file or a checkpoint folder), or an error
+/// listing every place looked in.
+pub fn shipped(name: &str) -> std::result::Result<PathBuf, String> {
+    let dirs = weights_dirs();
+    if let Some(found) = dirs.iter().map(|d| d.join(name)).find(|p| p.exists()) {
+        return Ok(found);
     }
+    let looked: Vec<String> = dirs.iter().map(|d| d.display().to_string()).collect();
+    Err(format!(
+        "shipped weights `{name}` not found; looked in {}; set WMUNIT_WEIGHTS_DIR to the folder \
+         holding the repository's weights/, or pass the path explicitly",
+        looked.join(", ")
+    ))
+}
+
+/// The folder [`shipped`] would name for `name`, found or not (for messages and defaults that
+/// are checked later): the first candidate that holds it, else the first candidate.
+pub fn weights_dir() -> PathBuf {
+    let dirs = weights_dirs();
+    dirs.iter()
+        .find(|d| d.exists())
+        .cloned()
+        .unwrap_or_else(|| dirs[0].clone())
+}
+
+/// [`shipped`] as a metric error.
+pub fn shipped_file(name: &str) -> Result<PathBuf> {
+    shipped(name).map_err(|message| MetricError::Weights {
+        path: name.to_string(),
+        message,
+    })
 }
 
 /// A loaded safetensors file whose tensors are taken out by name.

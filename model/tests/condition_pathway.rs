@@ -179,6 +179,7 @@ impl Toy {
             context_dim,
             frame_cond_dim,
             rope_theta: 10_000.0,
+            context_input: false,
         }
     }
 

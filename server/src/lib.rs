@@ -16,6 +16,7 @@ pub mod engine;
 pub mod fake;
 pub mod layers;
 pub mod metrics;
+pub mod prometheus;
 pub mod scheduler;
 pub mod service;
 pub mod world_model;
@@ -52,6 +53,8 @@ pub struct ServerConfig {
     pub limits: Limits,
     /// On shutdown, how long in-flight rollouts may run on before they are cancelled.
     pub shutdown_grace: Duration,
+    /// Where to serve the Prometheus text endpoint (`GET /metrics`); none by default.
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 impl Default for ServerConfig {
@@ -63,6 +66,7 @@ impl Default for ServerConfig {
             stream_buffer: 4,
             limits: Limits::default(),
             shutdown_grace: Duration::from_secs(30),
+            metrics_addr: None,
         }
     }
 }
@@ -117,9 +121,26 @@ pub async fn serve<E: Engine>(
         info: Arc::new(info),
         limits,
         scheduler: scheduler.clone(),
-        metrics,
+        metrics: metrics.clone(),
         stream_buffer: config.stream_buffer,
         next_id: AtomicU64::new(0),
+    };
+    // Dropped (and so stopped) when `serve` returns.
+    let _metrics_task = match config.metrics_addr {
+        Some(addr) => {
+            let (listener, bound) = prometheus::bind(addr)
+                .await
+                .map_err(|source| ServeError::Bind { addr, source })?;
+            info!(addr = %bound, "serving Prometheus metrics on /metrics");
+            eprintln!("metrics on {bound}");
+            let registry = prometheus::registry(metrics.clone());
+            Some(AbortOnDrop(tokio::spawn(async move {
+                if let Err(e) = prometheus::serve_metrics(listener, registry).await {
+                    warn!("the metrics endpoint stopped: {e}");
+                }
+            })))
+        }
+        None => None,
     };
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -186,6 +207,15 @@ pub async fn serve<E: Engine>(
     join(&scheduler).await;
     info!("server stopped");
     result.map_err(ServeError::from)
+}
+
+/// Aborts a background task when dropped.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 async fn join(scheduler: &Scheduler) {

@@ -8,6 +8,7 @@
 //! ImageNet-normalised images directly, like DINOv2.
 
 use std::path::{Path, PathBuf};
+use wmunit_metrics::weights::shipped;
 
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
@@ -30,17 +31,6 @@ pub struct AlexNet {
     pub pool: MaxPool2d,
 }
 
-/// Where shipped weights live: `$WMUNIT_WEIGHTS_DIR`, else the repository's `weights/`.
-pub fn weights_dir() -> PathBuf {
-    std::env::var_os("WMUNIT_WEIGHTS_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("..")
-                .join("weights")
-        })
-}
-
 impl AlexNet {
     fn init(device: &Device) -> AlexNet {
         let conv = |i: usize, o: usize, k: usize, s: usize, p: usize| {
@@ -61,7 +51,12 @@ impl AlexNet {
 
     /// Loads the shipped trunk (`weights/lpips_alex.safetensors`; its LPIPS heads are not used).
     pub fn shipped(device: &Device) -> Result<AlexNet, UnitError> {
-        AlexNet::load(&weights_dir().join("lpips_alex.safetensors"), device)
+        let name = "lpips_alex.safetensors";
+        let path = shipped(name).map_err(|message| UnitError::Checkpoint {
+            path: PathBuf::from(name),
+            message,
+        })?;
+        AlexNet::load(&path, device)
     }
 
     pub fn load(path: &Path, device: &Device) -> Result<AlexNet, UnitError> {

@@ -35,6 +35,12 @@ pub struct DitConfig {
     pub frame_cond_dim: usize,
     #[serde(default = "theta")]
     pub rope_theta: f64,
+    /// Every frame's tokens also get the context frame's patch at the same place, through its
+    /// own linear map (channel concatenation of the context, as DIAMOND stacks its past frames):
+    /// copying what does not move becomes a local map instead of something attention must learn.
+    /// Frame 0 of the input is the context.
+    #[serde(default)]
+    pub context_input: bool,
 }
 
 fn four() -> usize {
@@ -85,6 +91,8 @@ pub struct DitBlock {
 #[derive(Module, Debug)]
 pub struct Dit {
     pub patch_in: Linear,
+    /// The context frame's patches → every frame's tokens ([`DitConfig::context_input`]).
+    pub context_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
     pub context_embed: Option<Mlp>,
@@ -147,6 +155,9 @@ impl DitConfig {
         };
         Dit {
             patch_in: LinearConfig::new(self.patch_dim(), d).init(device),
+            context_in: self
+                .context_input
+                .then(|| LinearConfig::new(self.patch_dim(), d).init(device)),
             time_embed: Mlp::new(TIME_FEATURES, d, d, device),
             frame_embed: (self.frame_cond_dim > 0)
                 .then(|| Mlp::new(self.frame_cond_dim, d, d, device)),
@@ -170,7 +181,13 @@ impl DitConfig {
         if self.context_dim > 0 {
             per_block += s * 2 * d * d + 2 * n * d * d + 2 * s * n * d;
         }
-        let io = s * 2 * self.patch_dim() as u64 * d
+        let context_in = if self.context_input {
+            (h / self.patch * (w / self.patch)) as u64 * self.patch_dim() as u64 * d
+        } else {
+            0
+        };
+        let io = context_in
+            + s * 2 * self.patch_dim() as u64 * d
             + t * (TIME_FEATURES as u64 * d + 3 * d * d)
             + n * (self.context_dim as u64 * d + d * d);
         b as u64 * (self.depth as u64 * per_block + io)
@@ -255,7 +272,14 @@ impl Dit {
         let [b, t, c, h, w] = x.dims();
         let p = cfg.patch;
         let d = cfg.hidden;
-        let mut tokens = self.patch_in.forward(patchify(x, p));
+        let mut tokens = self.patch_in.forward(patchify(x.clone(), p));
+        if let Some(ci) = &self.context_in {
+            // tokens[b, t, i] += W_c · patch_i(x[b, 0]) for every frame t.
+            let hw = (h / p) * (w / p);
+            let ctx = ci.forward(patchify(x.narrow(1, 0, 1), p)); // [B, hw, D]
+            tokens =
+                (tokens.reshape([b, t, hw, d]) + ctx.unsqueeze_dim::<4>(1)).reshape([b, t * hw, d]);
+        }
 
         let mut e = self
             .time_embed
@@ -306,6 +330,7 @@ mod tests {
             context_dim,
             frame_cond_dim,
             rope_theta: 10_000.0,
+            context_input: false,
         }
     }
 

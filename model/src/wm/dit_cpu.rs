@@ -85,6 +85,7 @@ impl Dit {
                 rope_theta: cfg.rope_theta,
             },
             patch_in: linear(&self.patch_in)?,
+            context_in: optional(&self.context_in, linear)?,
             time_embed: mlp(&self.time_embed)?,
             frame_embed: optional(&self.frame_embed, mlp)?,
             context_embed: optional(&self.context_embed, mlp)?,
@@ -146,7 +147,9 @@ mod tests {
     #[test]
     fn equals_burns_forward() {
         let device = Device::flex();
-        for (context_dim, frame_cond_dim) in [(6, 0), (0, 5), (6, 5)] {
+        for (context_dim, frame_cond_dim, context_input) in
+            [(6, 0, false), (0, 5, false), (6, 5, false), (0, 5, true)]
+        {
             let cfg = DitConfig {
                 latent_channels: 4,
                 patch: 2,
@@ -157,6 +160,7 @@ mod tests {
                 context_dim,
                 frame_cond_dim,
                 rope_theta: 10_000.0,
+                context_input,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -214,6 +218,7 @@ mod tests {
             context_dim: 0,
             frame_cond_dim: 0,
             rope_theta: 10_000.0,
+            context_input: false,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

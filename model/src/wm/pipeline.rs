@@ -72,6 +72,10 @@ pub struct WmConfig {
     pub train_context_noise: f64,
     #[serde(default)]
     pub context_noise: f64,
+    /// Training loss weight on moving latent positions (`wm::train::moving_weights`); 0 = the
+    /// plain flow-matching loss. Recorded for the checkpoint's history, unused by rollouts.
+    #[serde(default)]
+    pub train_moving_weight: f64,
 }
 
 fn one() -> f64 {
@@ -194,6 +198,12 @@ impl WorldModel {
             if !(0.0..1.0).contains(&sigma) {
                 return bad(format!("{name} must be in [0, 1), got {sigma}"));
             }
+        }
+        if !(config.train_moving_weight.is_finite() && config.train_moving_weight >= 0.0) {
+            return bad(format!(
+                "train_moving_weight must be a finite number ≥ 0, got {}",
+                config.train_moving_weight
+            ));
         }
         if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
             return bad("horizon, sampler steps and max_chunks must be positive".into());

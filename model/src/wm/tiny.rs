@@ -102,6 +102,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             context_dim,
             frame_cond_dim,
             rope_theta: 10_000.0,
+            context_input: false,
         },
         height: 32,
         width: 32,
@@ -124,6 +125,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         unit_features: Default::default(),
         train_context_noise: 0.0,
         context_noise: 0.0,
+        train_moving_weight: 0.0,
     }
 }
 

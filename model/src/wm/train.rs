@@ -32,7 +32,7 @@ pub fn flow_matching_losses(
     tau: &[f64],
     noise: Tensor<5>,
 ) -> Tensor<1> {
-    flow_matching_losses_with(dit, latents, cond, tau, noise, None)
+    flow_matching_losses_with(dit, latents, cond, tau, noise, None, 0.0)
 }
 
 /// The conditioning latent noised to its own time per sample (context noise augmentation):
@@ -42,7 +42,13 @@ pub struct ContextNoise {
     pub noise: Tensor<5>,
 }
 
-/// [`flow_matching_losses`] with an optionally noised conditioning latent.
+/// [`flow_matching_losses`] with an optionally noised conditioning latent and a per-position
+/// weight that favours what moves: `w = 1 + λ·m`, where `m` is `|X_k − X_0|` averaged over
+/// channels and divided by its mean over the sample's positions (so `m` averages 1 whatever the
+/// latent scale). Where a few percent of the positions move, copying the context is the
+/// cheapest way to lower the plain loss; the weight makes the moving positions count `1 + λ·m`
+/// times as much. The weighted error is divided by the weights' mean, so `λ = 0` is the plain
+/// loss and the loss stays comparable across `λ`.
 pub fn flow_matching_losses_with(
     dit: &Dit,
     latents: Tensor<5>,
@@ -50,11 +56,13 @@ pub fn flow_matching_losses_with(
     tau: &[f64],
     noise: Tensor<5>,
     context: Option<&ContextNoise>,
+    moving_weight: f64,
 ) -> Tensor<1> {
     let [b, t, ..] = latents.dims();
     let hz = t - 1;
     let device = latents.device();
     let x0 = latents.clone().narrow(1, 0, 1);
+    let weight = (moving_weight > 0.0).then(|| moving_weights(&latents, moving_weight));
     let (x0, context_tau) = match context {
         Some(c) => {
             let t0: Vec<f32> = c.tau.iter().map(|&x| x as f32).collect();
@@ -74,10 +82,29 @@ pub fn flow_matching_losses_with(
             cond,
         )
         .narrow(1, 1, hz);
-    let err = (v - target_velocity(future, noise))
-        .square()
-        .reshape([b as i32, -1]);
-    err.mean_dim(1).reshape([b])
+    let err = (v - target_velocity(future, noise)).square();
+    match weight {
+        None => err.reshape([b as i32, -1]).mean_dim(1).reshape([b]),
+        Some(w) => {
+            let [_, l, c, h, wd] = err.dims();
+            let w = w.expand([b, l, c, h, wd]).reshape([b as i32, -1]);
+            let num = (err.reshape([b as i32, -1]) * w.clone()).mean_dim(1);
+            (num / w.mean_dim(1)).reshape([b])
+        }
+    }
+}
+
+/// `1 + λ·m` per generated latent position, `[B, L, 1, h, w]`: `m = |X_k − X_0|` (channel mean)
+/// over its per-sample mean. No gradient flows through it (the latents are data).
+pub fn moving_weights(latents: &Tensor<5>, lambda: f64) -> Tensor<5> {
+    let [b, t, ..] = latents.dims();
+    let x0 = latents.clone().narrow(1, 0, 1);
+    let future = latents.clone().narrow(1, 1, t - 1);
+    let d = (future - x0).abs().mean_dim(2); // [B, L, 1, h, w]
+    let dims = d.dims();
+    let mean = d.clone().reshape([b as i32, -1]).mean_dim(1); // [B, 1]
+    let m = d / (mean.reshape([b, 1, 1, 1, 1]).expand(dims) + 1e-6);
+    (m * lambda + 1.0).detach()
 }
 
 /// Exponential moving average of a module's float parameters: `ema ← d·ema + (1 − d)·model`.
@@ -145,6 +172,7 @@ mod tests {
                 &[0.2, 0.9],
                 noise.clone(),
                 Some(&context(t0)),
+                0.0,
             )
             .mean()
             .into_scalar::<f32>()
@@ -158,6 +186,59 @@ mod tests {
         let got = half.patch_in.weight.val();
         let diff = (got - a * 0.5).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-7, "{diff}");
+    }
+
+    #[test]
+    fn moving_weights_favour_the_positions_that_change() {
+        let device = Device::flex();
+        // Sample 0: one position of a 4×4 grid changes in the future frames; sample 1: none.
+        let mut data = vec![0.5f32; 2 * 3 * 2 * 4 * 4];
+        for f in 1..3 {
+            for c in 0..2 {
+                data[((f * 2) + c) * 16 + 5] = 2.5;
+            }
+        }
+        let latents = Tensor::<5>::from_data(TensorData::new(data, [2, 3, 2, 4, 4]), &device);
+        let w = moving_weights(&latents, 3.0);
+        assert_eq!(w.dims(), [2, 2, 1, 4, 4]);
+        let w: Vec<f32> = w.into_data().try_into_vec().unwrap();
+        // m averages 1, so the moving position gets 1 + 3·16 and the others 1.
+        assert!((w[5] - 49.0).abs() < 1e-3, "{}", w[5]);
+        assert!((w[16 + 5] - 49.0).abs() < 1e-3 && (w[0] - 1.0).abs() < 1e-6);
+        // Nothing moves: every weight is 1.
+        assert!(w[32..].iter().all(|&x| (x - 1.0).abs() < 1e-6));
+
+        let m = tiny_model(CondMode::Raw, &device).unwrap();
+        let latents = Tensor::<5>::random([2, 5, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let noise = Tensor::<5>::random([2, 4, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
+        };
+        let loss = |lambda: f64| -> Vec<f32> {
+            flow_matching_losses_with(
+                m.dit(),
+                latents.clone(),
+                &cond,
+                &[0.3, 0.7],
+                noise.clone(),
+                None,
+                lambda,
+            )
+            .into_data()
+            .try_into_vec()
+            .unwrap()
+        };
+        let plain =
+            flow_matching_losses(m.dit(), latents.clone(), &cond, &[0.3, 0.7], noise.clone());
+        let plain: Vec<f32> = plain.into_data().try_into_vec().unwrap();
+        assert_eq!(loss(0.0), plain);
+        let weighted = loss(4.0);
+        assert!(weighted.iter().all(|x| x.is_finite()));
+        assert!(
+            (weighted[0] - plain[0]).abs() > 1e-6,
+            "{weighted:?} {plain:?}"
+        );
     }
 
     struct Zero;
