@@ -56,14 +56,14 @@ spec:
               port: 50051
             periodSeconds: 10
             failureThreshold: 3
-          # Measured: see deploy/README.md ("Resources"). One replica uses the cores it is given
-          # for a batch; memory is the weights plus the batch's activations.
+          # Measured (deploy/README.md, "Resources"): 149 MiB peak for the shipped unit checkpoint
+          # serving batches of 8; the request leaves 3x headroom, the limit 7x.
           resources:
             requests:
               cpu: "2"
-              memory: 1Gi
+              memory: 512Mi
             limits:
-              memory: 2Gi
+              memory: 1Gi
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
