@@ -45,16 +45,6 @@ pub fn shipped(name: &str) -> std::result::Result<PathBuf, String> {
     ))
 }
 
-/// The folder [`shipped`] would name for `name`, found or not (for messages and defaults that
-/// are checked later): the first candidate that holds it, else the first candidate.
-pub fn weights_dir() -> PathBuf {
-    let dirs = weights_dirs();
-    dirs.iter()
-        .find(|d| d.exists())
-        .cloned()
-        .unwrap_or_else(|| dirs[0].clone())
-}
-
 /// [`shipped`] as a metric error.
 pub fn shipped_file(name: &str) -> Result<PathBuf> {
     shipped(name).map_err(|message| MetricError::Weights {

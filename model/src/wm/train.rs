@@ -142,20 +142,27 @@ pub fn ema_update<M: Module>(ema: M, model: &M, decay: f64) -> M {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wm::CondMode;
     use crate::wm::tiny::tiny_model;
+    use crate::wm::{CondMode, WorldModel};
     use burn::tensor::{Device, Distribution};
+
+    /// A tiny raw model, 2 samples of 1 + 4 random 4×4×4 latent frames, their noise and a zero
+    /// per-frame condition.
+    fn fixture(device: &Device) -> (WorldModel, Tensor<5>, Tensor<5>, DitCondition) {
+        let m = tiny_model(CondMode::Raw, device).unwrap();
+        let latents = Tensor::<5>::random([2, 5, 4, 4, 4], Distribution::Normal(0.0, 1.0), device);
+        let noise = Tensor::<5>::random([2, 4, 4, 4, 4], Distribution::Normal(0.0, 1.0), device);
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::zeros([2, 5, 256], device)),
+        };
+        (m, latents, noise, cond)
+    }
 
     #[test]
     fn loss_is_finite_and_ema_moves_towards_the_model() {
         let device = Device::flex();
-        let m = tiny_model(CondMode::Raw, &device).unwrap();
-        let latents = Tensor::<5>::random([2, 5, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
-        let noise = Tensor::<5>::random([2, 4, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
-        let cond = DitCondition {
-            context: None,
-            per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
-        };
+        let (m, latents, noise, cond) = fixture(&device);
         let loss = flow_matching_loss(m.dit(), latents.clone(), &cond, &[0.2, 0.9], noise.clone())
             .into_scalar::<f32>();
         assert!(loss.is_finite() && loss > 0.0, "{loss}");
@@ -208,13 +215,7 @@ mod tests {
         // Nothing moves: every weight is 1.
         assert!(w[32..].iter().all(|&x| (x - 1.0).abs() < 1e-6));
 
-        let m = tiny_model(CondMode::Raw, &device).unwrap();
-        let latents = Tensor::<5>::random([2, 5, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
-        let noise = Tensor::<5>::random([2, 4, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
-        let cond = DitCondition {
-            context: None,
-            per_frame: Some(Tensor::zeros([2, 5, 256], &device)),
-        };
+        let (m, latents, noise, cond) = fixture(&device);
         let loss = |lambda: f64| -> Vec<f32> {
             flow_matching_losses_with(
                 m.dit(),
