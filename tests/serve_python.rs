@@ -13,7 +13,8 @@ use std::path::Path;
 use std::process::Command;
 
 use serve_support::TestServer;
-use wmunit_server::ServerConfig;
+use serve_support::pki::Pki;
+use wmunit_server::{Auth, OpenService, ServerConfig, ServerTls};
 
 fn python() -> String {
     std::env::var("WMUNIT_PYTHON").unwrap_or_else(|_| "python3".into())
@@ -37,8 +38,8 @@ fn python_has_grpc(python: &str) -> Result<(), String> {
     }
 }
 
-#[test]
-fn python_grpcio_client_drives_the_server() {
+/// Runs the script against `s` with `extra` arguments, or skips (see the module docs).
+fn run_script(test: &str, s: &TestServer, server: &str, extra: &[&Path]) {
     let py = python();
     if let Err(why) = python_has_grpc(&py) {
         let msg = format!(
@@ -50,18 +51,19 @@ fn python_grpcio_client_drives_the_server() {
             std::env::var("WMUNIT_REQUIRE_PYTHON_GRPC").as_deref() != Ok("1"),
             "{msg}"
         );
-        eprintln!("SKIPPED python_grpcio_client_drives_the_server: {msg}");
+        eprintln!("SKIPPED {test}: {msg}");
         return;
     }
-    let s = TestServer::start(ServerConfig::default());
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = Command::new(&py)
-        .arg(root.join("tests/python/grpc_client_test.py"))
-        .args(["--server", s.url.trim_start_matches("http://")])
+    let mut cmd = Command::new(&py);
+    cmd.arg(root.join("tests/python/grpc_client_test.py"))
+        .args(["--server", server])
         .arg("--proto-dir")
-        .arg(root.join("proto"))
-        .output()
-        .unwrap();
+        .arg(root.join("proto"));
+    if let [ca, token] = extra {
+        cmd.arg("--tls-ca").arg(ca).arg("--token-file").arg(token);
+    }
+    let out = cmd.output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -70,5 +72,42 @@ fn python_grpcio_client_drives_the_server() {
     );
     assert!(stdout.contains("passed, 0 failed"), "{stdout}");
     eprintln!("{stdout}");
+    let _ = s;
+}
+
+#[test]
+fn python_grpcio_client_drives_the_server() {
+    let s = TestServer::start(ServerConfig::default());
+    let server = s.url.trim_start_matches("http://").to_string();
+    run_script("python_grpcio_client_drives_the_server", &s, &server, &[]);
+    s.shutdown();
+}
+
+/// The same client over TLS (a CA made at test time) with a bearer token; it also checks that a
+/// call without the token is UNAUTHENTICATED while health answers.
+#[test]
+fn python_grpcio_client_connects_over_tls_with_a_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let pki = Pki::write(dir.path());
+    let token = dir.path().join("token.txt");
+    std::fs::write(&token, "py-token-1\n").unwrap();
+    let s = TestServer::start(ServerConfig {
+        tls: Some(ServerTls::from_pem(
+            Pki::read(&pki.server_cert),
+            Pki::read(&pki.server_key),
+            None,
+        )),
+        auth: Some(
+            Auth::from_file(&token, vec![OpenService::Health, OpenService::Reflection]).unwrap(),
+        ),
+        ..ServerConfig::default()
+    });
+    let port = s.url.rsplit(':').next().unwrap().to_string();
+    run_script(
+        "python_grpcio_client_connects_over_tls_with_a_token",
+        &s,
+        &format!("localhost:{port}"),
+        &[&pki.ca, &token],
+    );
     s.shutdown();
 }

@@ -16,6 +16,7 @@ use wmunit_proto::v1 as pb;
 use wmunit_server::{Limits, RunningServer, ServerConfig};
 use wmunit_video::Frame;
 
+use crate::connect::Connect;
 use crate::remote::{Observation, Remote, RolloutInput};
 
 #[derive(Args)]
@@ -262,7 +263,7 @@ async fn load(
     let max_batch = config.max_batch;
     let server = RunningServer::start(model, config, "127.0.0.1:0".parse()?).await?;
     let url = server.url();
-    let probe = Remote::connect(&url).await?;
+    let probe = Remote::connect(&url, &Connect::plain()).await?;
     let info = probe.info.clone();
     let e = info
         .embodiments
@@ -282,7 +283,7 @@ async fn load(
         let raw_frames = args.raw_frames;
         let (w, h) = (info.width, info.height);
         tasks.push(tokio::spawn(async move {
-            let mut remote = match Remote::connect(&url).await {
+            let mut remote = match Remote::connect(&url, &Connect::plain()).await {
                 Ok(r) => r,
                 Err(err) => {
                     let mut t = tally.lock().await;

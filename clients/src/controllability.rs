@@ -53,6 +53,9 @@ pub struct ControllabilityArgs {
     /// A running `wmunit serve` (e.g. http://127.0.0.1:50051).
     #[arg(long)]
     server: Option<String>,
+    /// TLS and token for secured servers.
+    #[command(flatten)]
+    pub connect: crate::connect::ConnectArgs,
     /// Held-out LeRobot datasets, one embodiment each (repeat).
     #[arg(long, required = true)]
     data: Vec<PathBuf>,
@@ -496,7 +499,10 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("--checkpoint {}", dir.display()))?;
             (Generator::Local(Box::new(wm)), dir.display().to_string())
         }
-        (None, Some(url)) => (Generator::remote(url)?, url.clone()),
+        (None, Some(url)) => (
+            Generator::remote(url, &args.connect.resolve()?)?,
+            url.clone(),
+        ),
         (None, None) => bail!("give --checkpoint or --server"),
     };
     let info = generator.info()?;

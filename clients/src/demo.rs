@@ -22,6 +22,7 @@ use wmunit_metrics::weights::shipped;
 use wmunit_model::wm::{RolloutSpec, WorldModel};
 use wmunit_video::{Frame, Video, write_video};
 
+use crate::connect::Connect;
 use crate::generator::Generator;
 use crate::object_position::{position_error, task_colour};
 
@@ -79,6 +80,9 @@ struct CrossArgs {
     /// Roll the raw-action model out on this server instead of loading `--raw-checkpoint`.
     #[arg(long, conflicts_with = "raw_checkpoint")]
     raw_server: Option<String>,
+    /// TLS and token for secured servers (the same for both).
+    #[command(flatten)]
+    connect: crate::connect::ConnectArgs,
     /// Both models in-process (the default without `--server`/`--raw-server`).
     #[arg(long, conflicts_with_all = ["server", "raw_server"])]
     local: bool,
@@ -307,9 +311,14 @@ fn default_demo(common: &Common) -> anyhow::Result<()> {
 }
 
 /// A model given by URL (`server`) or checkpoint directory (default: the shipped `default`).
-fn generator(server: Option<&str>, dir: Option<&Path>, default: &str) -> anyhow::Result<Generator> {
+fn generator(
+    server: Option<&str>,
+    connect: &Connect,
+    dir: Option<&Path>,
+    default: &str,
+) -> anyhow::Result<Generator> {
     match server {
-        Some(url) => Generator::remote(url),
+        Some(url) => Generator::remote(url, connect),
         None => Ok(Generator::Local(Box::new(load(dir, default)?))),
     }
 }
@@ -321,9 +330,16 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
     } else {
         (cross.server.as_deref(), cross.raw_server.as_deref())
     };
-    let mut unit = generator(server, common.checkpoint.as_deref(), "wm-unit-tabletop")?;
+    let connect = cross.connect.resolve()?;
+    let mut unit = generator(
+        server,
+        &connect,
+        common.checkpoint.as_deref(),
+        "wm-unit-tabletop",
+    )?;
     let mut raw = generator(
         raw_server,
+        &connect,
         cross.raw_checkpoint.as_deref(),
         "wm-raw-tabletop",
     )?;

@@ -22,6 +22,9 @@ pub struct ServerEvalArgs {
     /// World-model server whose rollouts are scored (with --data) instead of --pred videos.
     #[arg(long, requires = "data", conflicts_with = "pred")]
     pub server: Option<String>,
+    /// TLS and token for secured servers.
+    #[command(flatten)]
+    pub connect: crate::connect::ConnectArgs,
     /// LeRobot dataset (one split) whose episodes are rolled out and scored.
     #[arg(long, requires = "server")]
     pub data: Option<PathBuf>,
@@ -61,6 +64,7 @@ pub fn run(args: &ServerEvalArgs, config: &EvalConfig) -> anyhow::Result<EvalRep
     let (Some(server), Some(data)) = (&args.server, &args.data) else {
         bail!("wmunit eval --server URL needs --data DIR (a LeRobot dataset)");
     };
+    let connect = args.connect.resolve()?;
     let dataset = LeRobotDataset::open(data)?;
     let video_key = match &args.video_key {
         Some(k) => k.clone(),
@@ -95,7 +99,7 @@ pub fn run(args: &ServerEvalArgs, config: &EvalConfig) -> anyhow::Result<EvalRep
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let mut remote = Remote::connect(server).await?;
+        let mut remote = Remote::connect(server, &connect).await?;
         let info = remote.info.clone();
         let e = remote.embodiment(&embodiment)?.clone();
         let horizon = info.horizon as usize;

@@ -8,6 +8,7 @@ use wmunit_proto::v1 as pb;
 use wmunit_server::convert::cond_mode_from_pb;
 use wmunit_video::Frame;
 
+use crate::connect::Connect;
 use crate::remote::{Observation, Remote, RolloutInput};
 
 /// What a demo needs to know about the model behind a generator.
@@ -34,12 +35,12 @@ pub struct Connection {
 }
 
 impl Generator {
-    /// Connects to the server at `url`.
-    pub fn remote(url: &str) -> anyhow::Result<Generator> {
+    /// Connects to the server at `url` (TLS and token from `connect`).
+    pub fn remote(url: &str, connect: &Connect) -> anyhow::Result<Generator> {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()?;
-        let remote = rt.block_on(Remote::connect(url))?;
+        let remote = rt.block_on(Remote::connect(url, connect))?;
         Ok(Generator::Remote(Box::new(Connection { remote, rt })))
     }
 

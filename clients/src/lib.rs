@@ -10,6 +10,7 @@ mod bench_rollout;
 mod bench_serve;
 mod bench_tabletop;
 mod bench_tokenizer;
+mod connect;
 mod controllability;
 mod data;
 mod demo;
@@ -56,6 +57,8 @@ enum LogFormat {
     Json,
 }
 
+// Parsed once per process: the size of the largest variant's arguments does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Score predicted videos against reference videos (PSNR, SSIM, LPIPS, FVD, flow EPE).

@@ -4,16 +4,19 @@
 use std::io::Cursor;
 
 use anyhow::{Context, bail};
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 use wmunit_proto::v1 as pb;
 use wmunit_proto::v1::world_model_client::WorldModelClient;
 use wmunit_server::convert::decode_frames;
 use wmunit_video::Frame;
 
+use crate::connect::{BearerToken, Connect};
+
 /// A connection to a server and the model it serves.
 #[derive(Clone)]
 pub struct Remote {
-    pub client: WorldModelClient<Channel>,
+    pub client: WorldModelClient<InterceptedService<Channel, BearerToken>>,
     pub info: pb::ModelInfo,
 }
 
@@ -77,11 +80,12 @@ pub struct Chunk {
 }
 
 impl Remote {
-    /// Connects to `url` (`http://host:port`, or `dns:///host:port` to balance over every
-    /// address of a name, see [`crate::target`]) and asks for the model's info.
-    pub async fn connect(url: &str) -> anyhow::Result<Remote> {
-        let channel = crate::target::channel(url).await?;
-        let mut client = WorldModelClient::new(channel)
+    /// Connects to `url` (`http://host:port`, `https://host:port`, or `dns:///host:port` to
+    /// balance over every address of a name, see [`crate::target`]) with `connect`'s TLS and
+    /// token, and asks for the model's info.
+    pub async fn connect(url: &str, connect: &Connect) -> anyhow::Result<Remote> {
+        let channel = crate::target::channel(url, connect).await?;
+        let mut client = WorldModelClient::with_interceptor(channel, connect.bearer()?)
             .max_decoding_message_size(256 << 20)
             .max_encoding_message_size(256 << 20);
         let info = client

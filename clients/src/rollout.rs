@@ -21,6 +21,9 @@ pub struct RolloutArgs {
     /// Server URL.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    /// TLS and token for secured servers.
+    #[command(flatten)]
+    pub connect: crate::connect::ConnectArgs,
     /// The first frame: a PNG/JPEG (sent as it is), or a video whose first frame is used.
     #[arg(long)]
     obs: PathBuf,
@@ -180,7 +183,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
 async fn run_async(args: RolloutArgs) -> anyhow::Result<()> {
     let observation = read_observation(&args.obs)?;
     let file = ActionFile::read(&args.actions)?;
-    let mut remote = Remote::connect(&args.server).await?;
+    let mut remote = Remote::connect(&args.server, &args.connect.resolve()?).await?;
     let info = remote.info.clone();
     let e = remote.embodiment(&args.embodiment)?.clone();
     if file.action_dim != e.action_dim as usize || file.state_dim != e.state_dim as usize {

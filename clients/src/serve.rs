@@ -15,7 +15,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use tracing::{info, warn};
 use wmunit_model::wm::WorldModel;
-use wmunit_server::{Limits, ServerConfig};
+use wmunit_server::{Auth, Limits, OpenService, ServerConfig, ServerTls};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -52,6 +52,27 @@ pub struct ServeArgs {
     /// Also serve Prometheus metrics (HTTP `GET /metrics`) on this address, e.g. 0.0.0.0:9090.
     #[arg(long)]
     metrics_addr: Option<SocketAddr>,
+    /// Serve TLS with this PEM certificate chain (with --tls-key); clients use https://.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Mutual TLS: refuse clients without a certificate signed by this PEM CA.
+    #[arg(long, requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+    /// Require `authorization: Bearer <token>` with one of this file's tokens (one per line,
+    /// `#` comments); others get UNAUTHENTICATED.
+    #[arg(long)]
+    auth_token_file: Option<PathBuf>,
+    /// Services that answer without a token when --auth-token-file is given: `health`,
+    /// `reflection` (comma-separated) or `none`.
+    #[arg(
+        long,
+        default_value = "health,reflection",
+        requires = "auth_token_file"
+    )]
+    auth_open: String,
 }
 
 pub fn load_model(checkpoint: &Path, device_name: &str) -> anyhow::Result<WorldModel> {
@@ -91,6 +112,23 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if !(args.shutdown_grace_s.is_finite() && args.shutdown_grace_s >= 0.0) {
         bail!("--shutdown-grace-s must be a non-negative number of seconds");
     }
+    // Security files are checked before the model loads: a typo fails in a second, not a minute.
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(ServerTls::from_files(
+            cert,
+            key,
+            args.tls_client_ca.as_deref(),
+        )?),
+        _ => None,
+    };
+    let auth = match &args.auth_token_file {
+        Some(path) => {
+            let open = OpenService::parse_list(&args.auth_open)
+                .map_err(|e| anyhow::anyhow!("--auth-open {e}"))?;
+            Some(Auth::from_file(path, open).map_err(anyhow::Error::msg)?)
+        }
+        None => None,
+    };
     let model = load_model(&args.checkpoint, &args.device)?;
     let i = model.info();
     info!(
@@ -114,6 +152,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         },
         shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
         metrics_addr: args.metrics_addr,
+        tls,
+        auth,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -123,11 +163,28 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("cannot listen on {}", args.addr))?;
         let addr = listener.local_addr()?;
-        info!(%addr, max_batch = config.max_batch, max_queue = config.max_queue, "serving wmunit.v1.WorldModel");
+        info!(
+            %addr,
+            max_batch = config.max_batch,
+            max_queue = config.max_queue,
+            tls = config.tls.as_ref().map_or("off", |t| if t.mutual() { "mutual" } else { "on" }),
+            tokens = config.auth.is_some(),
+            "serving wmunit.v1.WorldModel"
+        );
         if !addr.ip().is_loopback() {
-            warn!(%addr, "listening beyond this machine in plaintext and without authentication: \
-                anyone who reaches the port can use the service; keep it behind a private network \
-                or a proxy that terminates TLS");
+            let mutual = config.tls.as_ref().is_some_and(ServerTls::mutual);
+            match (config.tls.is_some(), config.auth.is_some() || mutual) {
+                (false, false) => warn!(%addr, "listening beyond this machine in plaintext and \
+                    without authentication: anyone who reaches the port can use the service; \
+                    give --tls-cert/--tls-key and --auth-token-file, or keep it behind a private \
+                    network or a proxy that terminates TLS"),
+                (false, true) => warn!(%addr, "listening beyond this machine without TLS: the \
+                    bearer tokens cross the network in the clear; give --tls-cert/--tls-key"),
+                (true, false) => warn!(%addr, "listening beyond this machine without \
+                    authentication: anyone who reaches the port can use the service; give \
+                    --auth-token-file or --tls-client-ca"),
+                (true, true) => {}
+            }
         }
         // Scripts read this line to find the port when --addr has port 0.
         eprintln!("listening on {addr}");

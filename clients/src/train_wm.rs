@@ -109,6 +109,11 @@ pub struct WmArgs {
     /// concatenation of the context, as DIAMOND does), so the unchanged scene is a local copy.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     context_input: bool,
+    /// Give every token its absolute (frame, row, column) position beside RoPE's relative one
+    /// (default on for new models). With `--init`, `true` adds it to a checkpoint made without
+    /// it (starting as a no-op); left out, `--init` keeps the checkpoint's choice.
+    #[arg(long, action = clap::ArgAction::Set)]
+    position_input: Option<bool>,
     /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
     /// its change from the context relative to the sample's mean change (0 = plain loss).
     #[arg(long, default_value_t = 0.0)]
@@ -458,7 +463,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         .and_then(|e| e.frames.first())
         .context("the training data has no frames")?;
     let (w, h) = first.dimensions();
-    let config = match &args.init {
+    let mut config = match &args.init {
         Some(dir) => WorldModel::load(dir, &plain)?.config,
         None => {
             let unit_features = match &tokenizer {
@@ -490,6 +495,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     frame_cond_dim,
                     rope_theta: 10_000.0,
                     context_input: args.context_input,
+                    position_input: args.position_input.unwrap_or(true),
                 },
                 height: h as usize,
                 width: w as usize,
@@ -515,6 +521,15 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 train_moving_weight: args.moving_weight,
             }
         }
+    };
+    // Only `--init` can disagree with the flag: a new model took it above.
+    let adds_position = match args.position_input {
+        Some(true) => !std::mem::replace(&mut config.dit.position_input, true),
+        Some(false) if config.dit.position_input => bail!(
+            "--init {} has a position input, --position-input false cannot drop it",
+            args.init.as_deref().unwrap_or(Path::new("")).display()
+        ),
+        _ => false,
     };
     if config.cond != cond {
         bail!(
@@ -583,11 +598,28 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         );
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
-        model
-            .load_from(&mut SafetensorsStore::from_file(&path))
+        // A position input being added is the one part the checkpoint may lack.
+        let loaded = model
+            .load_from(&mut SafetensorsStore::from_file(&path).allow_partial(adds_position))
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        ema = WorldModel::load(dir, &plain)?.into_dit();
-        eprintln!("fine-tuning from {}", dir.display());
+        if let Some((name, _)) = loaded
+            .missing
+            .iter()
+            .find(|(name, _)| !name.starts_with("position_in"))
+        {
+            bail!("{}: no tensor `{name}`", path.display());
+        }
+        // The checkpoint's weights are its EMA weights, so both start from them.
+        ema = ema_update(ema, &model.valid(), 0.0);
+        eprintln!(
+            "fine-tuning from {}{}",
+            dir.display(),
+            if adds_position {
+                " (position input added, starting at zero)"
+            } else {
+                ""
+            }
+        );
     } else {
         ema = ema_update(ema, &model.valid(), 0.0);
     }

@@ -33,6 +33,34 @@ pub fn time_frequencies(half: usize) -> Vec<f32> {
         .collect()
 }
 
+/// Frequencies per axis of the position features.
+pub const POSITION_FREQUENCIES: usize = 16;
+/// Width of the position features: (frame, row, column) × (cos, sin) × frequencies.
+pub const POSITION_FEATURES: usize = 3 * 2 * POSITION_FREQUENCIES;
+
+/// `[t·hp·wp, POSITION_FEATURES]` sinusoidal features of each token's (frame, row, column) index,
+/// tokens in (t, y, x) order: per axis the cosines of `index·ω_i`, then the sines, with
+/// `ω_i = 100^(-i/16)` (one radian per token down to about a hundredth), so any grid size gets
+/// distinct codes without parameters tied to it.
+pub fn position_features(t: usize, hp: usize, wp: usize) -> Vec<f32> {
+    let k = POSITION_FREQUENCIES;
+    let freqs: Vec<f64> = (0..k)
+        .map(|i| (-(100f64.ln()) * i as f64 / k as f64).exp())
+        .collect();
+    let mut out = Vec::with_capacity(t * hp * wp * POSITION_FEATURES);
+    for frame in 0..t {
+        for y in 0..hp {
+            for x in 0..wp {
+                for index in [frame, y, x] {
+                    out.extend(freqs.iter().map(|f| (index as f64 * f).cos() as f32));
+                    out.extend(freqs.iter().map(|f| (index as f64 * f).sin() as f32));
+                }
+            }
+        }
+    }
+    out
+}
+
 /// `fc2(SiLU(fc1(x)))`, the embedding MLPs.
 #[derive(Debug, Clone)]
 pub struct Mlp {
@@ -87,6 +115,8 @@ pub struct CpuDit {
     pub patch_in: Linear,
     /// The context frame's patches, added to every frame's tokens at the same place.
     pub context_in: Option<Linear>,
+    /// The tokens' absolute positions ([`position_features`]), added to every token.
+    pub position_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
     pub context_embed: Option<Mlp>,
@@ -231,6 +261,16 @@ impl CpuDit {
                     for (v, &c) in x[start..start + hw * d].iter_mut().zip(&ctx) {
                         *v += c;
                     }
+                }
+            }
+        }
+
+        if let Some(pi) = &self.position_in {
+            // The same [T·hw, D] rows for every sample.
+            let pos = pi.apply(&position_features(t, hp, wp));
+            for xs in x.chunks_exact_mut(s * d) {
+                for (v, &p) in xs.iter_mut().zip(&pos) {
+                    *v += p;
                 }
             }
         }
@@ -424,5 +464,39 @@ impl CpuDit {
             out[latent] = patches[patch]
         });
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every token of a 5-frame 20×40 grid (a 160×320 frame's latents at patch 2) gets its own
+    /// code, and frame, row and column each move it.
+    #[test]
+    fn position_features_tell_every_token_apart() {
+        let (t, hp, wp) = (5, 20, 40);
+        let f = position_features(t, hp, wp);
+        assert_eq!(f.len(), t * hp * wp * POSITION_FEATURES);
+        let rows: Vec<&[f32]> = f.chunks_exact(POSITION_FEATURES).collect();
+        let mut closest = f32::INFINITY;
+        for (i, a) in rows.iter().enumerate() {
+            for b in &rows[i + 1..] {
+                let d: f32 = a.iter().zip(*b).map(|(x, y)| (x - y) * (x - y)).sum();
+                closest = closest.min(d);
+            }
+        }
+        assert!(closest > 1e-3, "two tokens share a code: {closest}");
+        // Token 0 is all cosines 1, sines 0.
+        let k = POSITION_FREQUENCIES;
+        assert!(rows[0].chunks(k).step_by(2).flatten().all(|&v| v == 1.0));
+        assert!(
+            rows[0]
+                .chunks(k)
+                .skip(1)
+                .step_by(2)
+                .flatten()
+                .all(|&v| v == 0.0)
+        );
     }
 }

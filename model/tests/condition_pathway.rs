@@ -180,6 +180,7 @@ impl Toy {
             frame_cond_dim,
             rope_theta: 10_000.0,
             context_input: false,
+            position_input: false,
         }
     }
 

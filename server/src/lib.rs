@@ -11,6 +11,7 @@
 //!   implemented for `wmunit_model::wm::WorldModel` ([`world_model`]) and by
 //!   [`fake::FakeEngine`] for tests.
 
+pub mod auth;
 pub mod convert;
 pub mod engine;
 pub mod fake;
@@ -19,6 +20,7 @@ pub mod metrics;
 pub mod prometheus;
 pub mod scheduler;
 pub mod service;
+pub mod tls;
 pub mod world_model;
 
 use std::future::Future;
@@ -33,11 +35,13 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tracing::{info, warn};
 use wmunit_proto::v1::world_model_server::WorldModelServer;
 
+pub use auth::{Auth, OpenService};
 pub use convert::Limits;
 pub use engine::{Engine, EngineError, EngineInfo, RolloutSpec, RolloutState};
 use metrics::Metrics;
 use scheduler::{Scheduler, SchedulerConfig};
 use service::WorldModelService;
+pub use tls::ServerTls;
 
 /// Server settings (the `wmunit serve` flags).
 #[derive(Debug, Clone)]
@@ -55,6 +59,10 @@ pub struct ServerConfig {
     pub shutdown_grace: Duration,
     /// Where to serve the Prometheus text endpoint (`GET /metrics`); none by default.
     pub metrics_addr: Option<SocketAddr>,
+    /// TLS on the gRPC port (mutual with a client CA); plain HTTP/2 without.
+    pub tls: Option<ServerTls>,
+    /// Bearer tokens every request must carry (except open services); none by default.
+    pub auth: Option<Auth>,
 }
 
 impl Default for ServerConfig {
@@ -67,6 +75,8 @@ impl Default for ServerConfig {
             limits: Limits::default(),
             shutdown_grace: Duration::from_secs(30),
             metrics_addr: None,
+            tls: None,
+            auth: None,
         }
     }
 }
@@ -156,11 +166,16 @@ pub async fn serve<E: Engine>(
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let max_message_bytes = config.max_message_bytes;
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &config.tls {
+        builder = builder.tls_config(tls.config())?;
+    }
+    let server = builder
         .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
         .layer(tower::util::MapResponseLayer::new(move |res| {
             layers::oversize_is_invalid_argument(res, max_message_bytes)
         }))
+        .layer(auth::AuthLayer::new(config.auth.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -228,6 +243,7 @@ async fn join(scheduler: &Scheduler) {
 /// A server running on the current tokio runtime (tests, benchmarks, the in-process demo).
 pub struct RunningServer {
     pub addr: SocketAddr,
+    tls: bool,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), ServeError>>,
 }
@@ -245,20 +261,23 @@ impl RunningServer {
         let addr = listener
             .local_addr()
             .map_err(|source| ServeError::Bind { addr, source })?;
+        let tls = config.tls.is_some();
         let (stop, stopped) = oneshot::channel::<()>();
         let task = tokio::spawn(serve(engine, config, listener, async {
             let _ = stopped.await;
         }));
         Ok(RunningServer {
             addr,
+            tls,
             stop: Some(stop),
             task,
         })
     }
 
-    /// `http://ADDR`, for clients.
+    /// `http://ADDR`, or `https://ADDR` with TLS, for clients.
     pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
+        let scheme = if self.tls { "https" } else { "http" };
+        format!("{scheme}://{}", self.addr)
     }
 
     /// Shuts down gracefully (as on SIGTERM) and waits for the server to end.

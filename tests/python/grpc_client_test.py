@@ -2,6 +2,8 @@
 grpcio-tools at run time, plus the standard health and reflection clients.
 
     python tests/python/grpc_client_test.py --server 127.0.0.1:50051 --proto-dir proto
+    python tests/python/grpc_client_test.py --server localhost:50051 --proto-dir proto \
+        --tls-ca ca.pem --token-file token.txt        # a server with TLS and bearer tokens
 
 Exits non-zero on the first failed check; prints one line per check and a final
 "N passed, 0 failed" line.
@@ -57,10 +59,28 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--server", required=True, help="host:port")
     ap.add_argument("--proto-dir", required=True)
+    ap.add_argument("--tls-ca", help="PEM CA of the server's certificate: connect over TLS")
+    ap.add_argument("--token-file", help="send this file's bearer token with every call")
     args = ap.parse_args()
 
-    channel = grpc.insecure_channel(args.server)
+    if args.tls_ca:
+        with open(args.tls_ca, "rb") as f:
+            tls = grpc.ssl_channel_credentials(root_certificates=f.read())
+        creds = tls
+        if args.token_file:
+            with open(args.token_file) as f:
+                token = f.read().strip()
+            creds = grpc.composite_channel_credentials(tls, grpc.access_token_call_credentials(token))
+        channel = grpc.secure_channel(args.server, creds)
+    else:
+        channel = grpc.insecure_channel(args.server)
     grpc.channel_ready_future(channel).result(timeout=30)
+
+    if args.tls_ca and args.token_file:
+        # The same TLS channel without the token: health stays open, the model does not.
+        bare = grpc.secure_channel(args.server, tls)
+        r = health_pb2_grpc.HealthStub(bare).Check(health_pb2.HealthCheckRequest(), timeout=10)
+        check("health answers without a token", r.status == health_pb2.HealthCheckResponse.SERVING)
 
     # Health: the standard service, for the whole server and for ours.
     health = health_pb2_grpc.HealthStub(channel)
@@ -78,6 +98,17 @@ def main():
     with tempfile.TemporaryDirectory() as out:
         pb, pb_grpc = generate_stubs(args.proto_dir, out)
         stub = pb_grpc.WorldModelStub(channel)
+
+        if args.tls_ca and args.token_file:
+            try:
+                pb_grpc.WorldModelStub(bare).GetModelInfo(pb.GetModelInfoRequest(), timeout=10)
+                check("a call without a token is refused", False, "was answered")
+            except grpc.RpcError as err:
+                check(
+                    "a call without a token is UNAUTHENTICATED",
+                    err.code() == grpc.StatusCode.UNAUTHENTICATED,
+                    f"{err.code()} {err.details()}",
+                )
 
         info = stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=10)
         check("GetModelInfo", info.width > 0 and info.height > 0 and len(info.embodiments) > 0)

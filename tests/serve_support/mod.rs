@@ -2,6 +2,8 @@
 //! random checkpoint, and requests for it.
 #![allow(dead_code, clippy::unwrap_used)]
 
+pub mod pki;
+
 use std::io::Cursor;
 use std::time::Duration;
 

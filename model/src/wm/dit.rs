@@ -41,6 +41,14 @@ pub struct DitConfig {
     /// Frame 0 of the input is the context.
     #[serde(default)]
     pub context_input: bool,
+    /// Every token also gets its absolute (frame, row, column) position: fixed sinusoidal
+    /// features through a zero-initialised linear map. RoPE alone only tells attention relative
+    /// offsets, so on a plain table a token cannot know where the arm that the actions place
+    /// should be drawn, nor a frame which of the chunk's actions is its own; Cosmos adds
+    /// absolute embeddings beside its RoPE for the same reason. Zero-initialised, so adding it
+    /// to a trained checkpoint (`train wm --init`) starts from the same function.
+    #[serde(default)]
+    pub position_input: bool,
 }
 
 fn four() -> usize {
@@ -50,7 +58,7 @@ fn theta() -> f64 {
     10_000.0
 }
 
-pub use wmunit_kernels::dit::TIME_FEATURES;
+pub use wmunit_kernels::dit::{POSITION_FEATURES, TIME_FEATURES};
 
 /// The layer norms' ε.
 pub const NORM_EPS: f64 = 1e-6;
@@ -93,6 +101,8 @@ pub struct Dit {
     pub patch_in: Linear,
     /// The context frame's patches → every frame's tokens ([`DitConfig::context_input`]).
     pub context_in: Option<Linear>,
+    /// Absolute token positions → every token ([`DitConfig::position_input`]).
+    pub position_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
     pub context_embed: Option<Mlp>,
@@ -158,6 +168,9 @@ impl DitConfig {
             context_in: self
                 .context_input
                 .then(|| LinearConfig::new(self.patch_dim(), d).init(device)),
+            position_in: self
+                .position_input
+                .then(|| zero_linear(POSITION_FEATURES, d, device)),
             time_embed: Mlp::new(TIME_FEATURES, d, d, device),
             frame_embed: (self.frame_cond_dim > 0)
                 .then(|| Mlp::new(self.frame_cond_dim, d, d, device)),
@@ -186,7 +199,13 @@ impl DitConfig {
         } else {
             0
         };
+        let position_in = if self.position_input {
+            s * POSITION_FEATURES as u64 * d
+        } else {
+            0
+        };
         let io = context_in
+            + position_in
             + s * 2 * self.patch_dim() as u64 * d
             + t * (TIME_FEATURES as u64 * d + 3 * d * d)
             + n * (self.context_dim as u64 * d + d * d);
@@ -280,6 +299,14 @@ impl Dit {
             tokens =
                 (tokens.reshape([b, t, hw, d]) + ctx.unsqueeze_dim::<4>(1)).reshape([b, t * hw, d]);
         }
+        if let Some(pi) = &self.position_in {
+            let features = wmunit_kernels::dit::position_features(t, h / p, w / p);
+            let features = Tensor::<2>::from_data(
+                TensorData::new(features, [t * (h / p) * (w / p), POSITION_FEATURES]),
+                &tokens.device(),
+            );
+            tokens = tokens + pi.forward(features).unsqueeze_dim::<3>(0);
+        }
 
         let mut e = self
             .time_embed
@@ -331,6 +358,7 @@ mod tests {
             frame_cond_dim,
             rope_theta: 10_000.0,
             context_input: false,
+            position_input: false,
         }
     }
 
@@ -379,5 +407,39 @@ mod tests {
             c.forward_macs(2, 3, 4, 4, 8),
             2 * c.forward_macs(1, 3, 4, 4, 8)
         );
+    }
+
+    /// The position input starts as a no-op (so `--init` from a checkpoint without it keeps its
+    /// function), and once trained it tells identical tokens apart by where they are.
+    #[test]
+    fn position_input_starts_as_a_no_op_and_then_tells_places_apart() {
+        let device = Device::flex();
+        let mut dit = tiny(0, 5).init(&device);
+        dit.patch_out = LinearConfig::new(24, 16).init(&device);
+        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(24, 144).init(&device);
+        }
+        // A uniform input: every token of a frame is the same.
+        let x = Tensor::<5>::ones([1, 2, 4, 4, 4], &device) * 0.5;
+        let tau = Tensor::<2>::from_floats([[1.0, 0.4]], &device);
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::<3>::ones([1, 2, 5], &device)),
+        };
+        let without = dit.forward(x.clone(), tau.clone(), &cond);
+        let mut with = dit.clone();
+        with.position_in = Some(zero_linear(POSITION_FEATURES, 24, &device));
+        let same = with.forward(x.clone(), tau.clone(), &cond);
+        assert_eq!(same.into_data(), without.into_data());
+
+        with.position_in = Some(LinearConfig::new(POSITION_FEATURES, 24).init(&device));
+        let v = with.forward(x, tau, &cond);
+        // Frame 1's two patches (top-left and bottom-right 2×2 corners) now differ.
+        let frame = v.narrow(1, 1, 1);
+        let a = frame.clone().narrow(3, 0, 2).narrow(4, 0, 2);
+        let b = frame.narrow(3, 2, 2).narrow(4, 2, 2);
+        let diff = (a - b).abs().max().into_scalar::<f32>();
+        assert!(diff > 1e-3, "{diff}");
     }
 }

@@ -86,6 +86,7 @@ impl Dit {
             },
             patch_in: linear(&self.patch_in)?,
             context_in: optional(&self.context_in, linear)?,
+            position_in: optional(&self.position_in, linear)?,
             time_embed: mlp(&self.time_embed)?,
             frame_embed: optional(&self.frame_embed, mlp)?,
             context_embed: optional(&self.context_embed, mlp)?,
@@ -127,6 +128,7 @@ pub fn forward(
 mod tests {
     use super::*;
     use crate::wm::DitConfig;
+    use crate::wm::dit::POSITION_FEATURES;
     use burn::nn::LinearConfig;
     use burn::tensor::{Device, Distribution};
 
@@ -134,6 +136,9 @@ mod tests {
     fn drawn(cfg: &DitConfig, device: &Device) -> Dit {
         let mut dit = cfg.init(device);
         let d = cfg.hidden;
+        if cfg.position_input {
+            dit.position_in = Some(LinearConfig::new(POSITION_FEATURES, d).init(device));
+        }
         dit.patch_out = LinearConfig::new(d, cfg.patch_dim()).init(device);
         dit.modulation_out = LinearConfig::new(d, 2 * d).init(device);
         for b in &mut dit.blocks {
@@ -147,9 +152,12 @@ mod tests {
     #[test]
     fn equals_burns_forward() {
         let device = Device::flex();
-        for (context_dim, frame_cond_dim, context_input) in
-            [(6, 0, false), (0, 5, false), (6, 5, false), (0, 5, true)]
-        {
+        for (context_dim, frame_cond_dim, context_input, position_input) in [
+            (6, 0, false, false),
+            (0, 5, false, false),
+            (6, 5, false, true),
+            (0, 5, true, true),
+        ] {
             let cfg = DitConfig {
                 latent_channels: 4,
                 patch: 2,
@@ -161,6 +169,7 @@ mod tests {
                 frame_cond_dim,
                 rope_theta: 10_000.0,
                 context_input,
+                position_input,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -219,6 +228,7 @@ mod tests {
             frame_cond_dim: 0,
             rope_theta: 10_000.0,
             context_input: false,
+            position_input: false,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

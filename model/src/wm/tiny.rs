@@ -103,6 +103,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             frame_cond_dim,
             rope_theta: 10_000.0,
             context_input: false,
+            position_input: false,
         },
         height: 32,
         width: 32,
