@@ -332,6 +332,42 @@ fn train_world_models_and_run_the_demos() {
         .collect();
     assert_eq!(run(&bad), ExitCode::FAILURE);
     assert!(!dir.path().join("wm_bad/model.safetensors").exists());
+    // The position input: on by default, added to a checkpoint without it by `--init`, never
+    // silently dropped.
+    assert!(model.config.dit.position_input);
+    let with_out = |out: &str, extra: &[&'static str]| -> Vec<String> {
+        wm4_args
+            .iter()
+            .map(|&a| {
+                if a == wm4 {
+                    out.to_string()
+                } else {
+                    a.to_string()
+                }
+            })
+            .chain(extra.iter().map(|s| s.to_string()))
+            .collect()
+    };
+    let run_owned = |args: &[String]| run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let nopos = p("wm_nopos");
+    assert_eq!(
+        run_owned(&with_out(&nopos, &["--position-input", "false"])),
+        ExitCode::SUCCESS
+    );
+    let config = |dir: &str| {
+        WorldModel::load(Path::new(dir), &Device::flex())
+            .unwrap()
+            .config
+    };
+    assert!(!config(&nopos).dit.position_input);
+    let addpos = p("wm_addpos");
+    let mut add = with_out(&addpos, &["--position-input", "true"]);
+    add.extend(["--init".to_string(), nopos.clone()]);
+    assert_eq!(run_owned(&add), ExitCode::SUCCESS);
+    assert!(config(&addpos).dit.position_input);
+    let mut dropping = with_out(&p("wm_droppos"), &["--position-input", "false"]);
+    dropping.extend(["--init".to_string(), wm4.clone()]);
+    assert_eq!(run_owned(&dropping), ExitCode::FAILURE);
     // WM-Action: an action-only tokenizer (no visual anchoring) conditions the third mode.
     let tok_a = p("tok_action");
     let action_only = [
