@@ -332,9 +332,9 @@ fn train_world_models_and_run_the_demos() {
         .collect();
     assert_eq!(run(&bad), ExitCode::FAILURE);
     assert!(!dir.path().join("wm_bad/model.safetensors").exists());
-    // The position input: on by default, added to a checkpoint without it by `--init`, never
+    // The position input: off by default, added to a checkpoint without it by `--init`, never
     // silently dropped.
-    assert!(model.config.dit.position_input);
+    assert!(!model.config.dit.position_input);
     let with_out = |out: &str, extra: &[&'static str]| -> Vec<String> {
         wm4_args
             .iter()
@@ -366,7 +366,7 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(run_owned(&add), ExitCode::SUCCESS);
     assert!(config(&addpos).dit.position_input);
     let mut dropping = with_out(&p("wm_droppos"), &["--position-input", "false"]);
-    dropping.extend(["--init".to_string(), wm4.clone()]);
+    dropping.extend(["--init".to_string(), addpos.clone()]);
     assert_eq!(run_owned(&dropping), ExitCode::FAILURE);
     // WM-Action: an action-only tokenizer (no visual anchoring) conditions the third mode.
     let tok_a = p("tok_action");

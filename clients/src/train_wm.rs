@@ -110,8 +110,9 @@ pub struct WmArgs {
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     context_input: bool,
     /// Give every token its absolute (frame, row, column) position beside RoPE's relative one
-    /// (default on for new models). With `--init`, `true` adds it to a checkpoint made without
-    /// it (starting as a no-op); left out, `--init` keeps the checkpoint's choice.
+    /// (default off for new models: no effect measured at 2500 steps, docs/RESULTS.md). With
+    /// `--init`, `true` adds it to a checkpoint made without it (starting as a no-op); left out,
+    /// `--init` keeps the checkpoint's choice.
     #[arg(long, action = clap::ArgAction::Set)]
     position_input: Option<bool>,
     /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
@@ -495,7 +496,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     frame_cond_dim,
                     rope_theta: 10_000.0,
                     context_input: args.context_input,
-                    position_input: args.position_input.unwrap_or(true),
+                    position_input: args.position_input.unwrap_or(false),
                 },
                 height: h as usize,
                 width: w as usize,
