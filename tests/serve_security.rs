@@ -79,11 +79,9 @@ fn tls_serves_trusted_clients_and_refuses_plaintext_and_strangers() {
     });
     assert!(plain, "plaintext was answered on the TLS port");
 
-    // A client trusting another CA (here the client certificate's self-made CA) refuses the
-    // server's certificate.
-    let other = dir.path().join("other-ca.pem");
-    std::fs::write(&other, Pki::read(&pki.rogue_cert)).unwrap();
-    assert!(connect(&s, &other, None).is_err());
+    // A client trusting another CA refuses the server's certificate.
+    let err = connect(&s, &pki.rogue_ca, None).expect_err("another CA");
+    assert!(!err.contains("Unauthenticated"), "{err}");
     s.shutdown();
 }
 
@@ -92,8 +90,7 @@ fn mutual_tls_needs_a_client_certificate_from_the_ca() {
     let dir = tempfile::tempdir().unwrap();
     let pki = Pki::write(dir.path());
     let s = tls_server(&pki, true, None);
-    let refused = connect(&s, &pki.ca, None).expect_err("no client certificate");
-    assert!(!refused.is_empty());
+    connect(&s, &pki.ca, None).expect_err("no client certificate");
     connect(&s, &pki.ca, Some((&pki.rogue_cert, &pki.rogue_key)))
         .expect_err("a certificate from another CA");
     connect(&s, &pki.ca, Some((&pki.client_cert, &pki.client_key)))
@@ -242,7 +239,8 @@ fn wmunit_rollout_connects_over_tls_with_a_token() {
             .len(),
         5
     );
-    // Without the token, without the CA, or in plaintext: refused with an error, not a panic.
+    // Without the token (the server refuses), without the CA (the client refuses https://
+    // without one) or with http:// and a CA (the client refuses): an error, not a panic.
     assert_eq!(run(&url, &ca), ExitCode::FAILURE);
     assert_eq!(run(&url, &tok), ExitCode::FAILURE);
     assert_eq!(
@@ -271,20 +269,13 @@ fn bad_security_files_are_named_in_the_error() {
     let err = Auth::from_file(&empty, vec![]).unwrap_err();
     assert!(err.starts_with("--auth-token-file"), "{err}");
 
-    // `wmunit serve` refuses them before loading any model (the checkpoint does not exist).
+    // (`wmunit serve` checks these before loading a model: clients/src/serve.rs's tests.)
     let serve = |extra: &[&str]| {
         let mut args = vec!["wmunit", "serve", "--checkpoint", "no-such-checkpoint"];
         args.extend_from_slice(extra);
         wmunit_cli::main_with_args(args)
     };
     let key = pki.server_key.display().to_string();
-    let m = missing.display().to_string();
-    assert_eq!(
-        serve(&["--tls-cert", &m, "--tls-key", &key]),
-        ExitCode::FAILURE
-    );
     // --tls-cert without --tls-key is a usage error (exit 2).
     assert_eq!(serve(&["--tls-cert", &key]), ExitCode::from(2));
-    let e = empty.display().to_string();
-    assert_eq!(serve(&["--auth-token-file", &e]), ExitCode::FAILURE);
 }

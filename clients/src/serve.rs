@@ -105,20 +105,14 @@ async fn shutdown_signal() {
     }
 }
 
-pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    if args.max_batch == 0 {
-        bail!("--max-batch must be at least 1");
-    }
-    if !(args.shutdown_grace_s.is_finite() && args.shutdown_grace_s >= 0.0) {
-        bail!("--shutdown-grace-s must be a non-negative number of seconds");
-    }
-    // Security files are checked before the model loads: a typo fails in a second, not a minute.
+/// The TLS and token settings of the flags, every file read and checked.
+fn security(args: &ServeArgs) -> anyhow::Result<(Option<ServerTls>, Option<Auth>)> {
     let tls = match (&args.tls_cert, &args.tls_key) {
-        (Some(cert), Some(key)) => Some(ServerTls::from_files(
-            cert,
-            key,
-            args.tls_client_ca.as_deref(),
-        )?),
+        (Some(cert), Some(key)) => {
+            let tls = ServerTls::from_files(cert, key, args.tls_client_ca.as_deref())?;
+            tls.check().map_err(anyhow::Error::msg)?;
+            Some(tls)
+        }
         _ => None,
     };
     let auth = match &args.auth_token_file {
@@ -129,6 +123,18 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
+    Ok((tls, auth))
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    if args.max_batch == 0 {
+        bail!("--max-batch must be at least 1");
+    }
+    if !(args.shutdown_grace_s.is_finite() && args.shutdown_grace_s >= 0.0) {
+        bail!("--shutdown-grace-s must be a non-negative number of seconds");
+    }
+    // Security files are checked before the model loads: a typo fails in a second, not a minute.
+    let (tls, auth) = security(&args)?;
     let model = load_model(&args.checkpoint, &args.device)?;
     let i = model.info();
     info!(
@@ -191,4 +197,70 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         wmunit_server::serve(model, config, listener, shutdown_signal()).await?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn security_of(flags: &[&str]) -> anyhow::Result<(Option<ServerTls>, Option<Auth>)> {
+        let args = ["serve", "--checkpoint", "unused"].iter().chain(flags);
+        security(&Cli::try_parse_from(args)?.serve)
+    }
+
+    /// Each bad file is refused by `security`, which `run` calls before loading the model, with
+    /// the flag and the file named.
+    #[test]
+    fn bad_security_files_are_refused_with_their_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let put = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p.display().to_string()
+        };
+        let cert = put(
+            "cert.pem",
+            "-----BEGIN CERTIFICATE-----\nbm90IGEgY2VydA==\n-----END CERTIFICATE-----\n",
+        );
+        let key = put(
+            "key.pem",
+            "-----BEGIN PRIVATE KEY-----\nbm90IGEga2V5\n-----END PRIVATE KEY-----\n",
+        );
+        let missing = dir.path().join("missing.pem").display().to_string();
+        let err = |flags: &[&str]| format!("{:#}", security_of(flags).unwrap_err());
+
+        let e = err(&["--tls-cert", &missing, "--tls-key", &key]);
+        assert!(
+            e.starts_with("--tls-cert ") && e.contains("missing.pem"),
+            "{e}"
+        );
+        let e = err(&["--tls-cert", &key, "--tls-key", &key]);
+        assert!(
+            e.starts_with("--tls-cert ") && e.contains("CERTIFICATE"),
+            "{e}"
+        );
+        let e = err(&["--tls-cert", &cert, "--tls-key", &cert]);
+        assert!(e.starts_with("--tls-key "), "{e}");
+        // Right labels, contents that are not a certificate and key.
+        let e = err(&["--tls-cert", &cert, "--tls-key", &key]);
+        assert!(e.starts_with("--tls-cert/--tls-key: "), "{e}");
+        let empty = put("tokens.txt", "# none yet\n\n");
+        let e = err(&["--auth-token-file", &empty]);
+        assert!(
+            e.starts_with("--auth-token-file ") && e.contains("no tokens"),
+            "{e}"
+        );
+        let tokens = put("tokens2.txt", "abc\n");
+        let e = err(&["--auth-token-file", &tokens, "--auth-open", "metrics"]);
+        assert!(e.starts_with("--auth-open `metrics`"), "{e}");
+        let (tls, auth) = security_of(&["--auth-token-file", &tokens]).unwrap();
+        assert!(tls.is_none() && auth.is_some());
+    }
 }

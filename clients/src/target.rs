@@ -23,11 +23,14 @@ pub fn dns_target(url: &str) -> Option<&str> {
         .or_else(|| url.strip_prefix("dns:"))
 }
 
-/// The host of `scheme://host:port/…` or `host:port` (brackets of an IPv6 literal kept off).
+/// The host of `scheme://[user@]host:port/…`, a `dns:` target or `host:port` (brackets of an
+/// IPv6 literal kept off).
 fn host_of(url: &str) -> &str {
-    let rest = url.split_once("://").map_or(url, |(_, r)| r);
-    let rest = rest.trim_start_matches('/');
+    let rest = dns_target(url)
+        .or_else(|| url.split_once("://").map(|(_, r)| r))
+        .unwrap_or(url);
     let authority = rest.split('/').next().unwrap_or(rest);
+    let authority = authority.rsplit_once('@').map_or(authority, |(_, h)| h);
     if let Some(v6) = authority.strip_prefix('[') {
         return v6.split(']').next().unwrap_or(v6);
     }
@@ -133,5 +136,7 @@ mod tests {
         assert_eq!(host_of("dns:///wmunit.ns.svc:50051"), "wmunit.ns.svc");
         assert_eq!(host_of("https://[::1]:50051"), "::1");
         assert_eq!(host_of("https://localhost"), "localhost");
+        assert_eq!(host_of("dns:wmunit:50051"), "wmunit");
+        assert_eq!(host_of("https://user@wm.example:443/x"), "wm.example");
     }
 }

@@ -78,7 +78,7 @@ impl Auth {
             return Err("no tokens: expected at least one".into());
         }
         for (i, t) in tokens.iter().enumerate() {
-            if t.is_empty() || t.chars().any(char::is_whitespace) || !t.is_ascii() {
+            if t.is_empty() || !t.bytes().all(|b| b.is_ascii_graphic()) {
                 return Err(format!(
                     "token {}: expected printable ASCII without spaces",
                     i + 1
@@ -113,7 +113,14 @@ impl Auth {
 
     /// Whether `header` (the `authorization` value) carries a configured token.
     pub fn accepts(&self, header: Option<&[u8]>) -> bool {
-        let Some(token) = header.and_then(|h| h.strip_prefix(b"Bearer ")) else {
+        // The scheme is case-insensitive (RFC 7235).
+        let Some(token) = header
+            .filter(|h| {
+                h.get(..7)
+                    .is_some_and(|p| p.eq_ignore_ascii_case(b"bearer "))
+            })
+            .map(|h| &h[7..])
+        else {
             return false;
         };
         let given = digest(token);
@@ -202,7 +209,8 @@ mod tests {
         assert!(auth.accepts(Some(b"Bearer beta-2")));
         assert!(!auth.accepts(Some(b"Bearer alph")));
         assert!(!auth.accepts(Some(b"Bearer alphaa")));
-        assert!(!auth.accepts(Some(b"bearer alpha")));
+        assert!(auth.accepts(Some(b"bearer alpha")));
+        assert!(!auth.accepts(Some(b"Basic alpha")));
         assert!(!auth.accepts(Some(b"alpha")));
         assert!(!auth.accepts(None));
     }
@@ -213,7 +221,9 @@ mod tests {
         let auth = Auth::new(&["t".into()], open).unwrap();
         assert!(auth.is_open("/grpc.health.v1.Health/Check"));
         assert!(auth.is_open("/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo"));
+        assert!(auth.is_open("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"));
         assert!(!auth.is_open("/wmunit.v1.WorldModel/Rollout"));
+        assert!(Auth::new(&["tab\there".into()], vec![]).is_err());
         assert_eq!(OpenService::parse_list("none").unwrap(), vec![]);
         assert!(
             OpenService::parse_list("metrics")

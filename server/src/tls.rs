@@ -3,8 +3,12 @@
 //! handshake).
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+
+/// How long a TLS handshake may take.
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// PEM files as read from disk, checked to hold what their flag names.
 #[derive(Debug, Clone)]
@@ -68,12 +72,30 @@ impl ServerTls {
         }
     }
 
+    /// Parses the certificate and key as the server will (a key that does not match, an
+    /// encrypted key or a damaged file fails here, at start-up, not when serving begins).
+    pub fn check(&self) -> Result<(), String> {
+        tonic::transport::Server::builder()
+            .tls_config(self.config())
+            .map(|_| ())
+            .map_err(|e| {
+                let source =
+                    std::error::Error::source(&e).map_or(String::new(), |s| format!(": {s}"));
+                format!(
+                    "--tls-cert/--tls-key: the certificate and key are not usable ({e}{source})"
+                )
+            })
+    }
+
     pub fn mutual(&self) -> bool {
         self.client_ca.is_some()
     }
 
     pub fn config(&self) -> ServerTlsConfig {
-        let config = ServerTlsConfig::new().identity(Identity::from_pem(&self.cert, &self.key));
+        // A peer that opens the connection and never finishes the handshake is dropped.
+        let config = ServerTlsConfig::new()
+            .identity(Identity::from_pem(&self.cert, &self.key))
+            .timeout(HANDSHAKE_TIMEOUT);
         match &self.client_ca {
             Some(ca) => config.client_ca_root(Certificate::from_pem(ca)),
             None => config,

@@ -69,7 +69,8 @@ def main():
         creds = tls
         if args.token_file:
             with open(args.token_file) as f:
-                token = f.read().strip()
+                # The first line that is not blank or a `#` comment, as the Rust client reads it.
+                token = next(l.strip() for l in f if l.strip() and not l.lstrip().startswith("#"))
             creds = grpc.composite_channel_credentials(tls, grpc.access_token_call_credentials(token))
         channel = grpc.secure_channel(args.server, creds)
     else:
@@ -81,6 +82,8 @@ def main():
         bare = grpc.secure_channel(args.server, tls)
         r = health_pb2_grpc.HealthStub(bare).Check(health_pb2.HealthCheckRequest(), timeout=10)
         check("health answers without a token", r.status == health_pb2.HealthCheckResponse.SERVING)
+        bare_services = ProtoReflectionDescriptorDatabase(bare).get_services()
+        check("reflection answers without a token", "wmunit.v1.WorldModel" in bare_services)
 
     # Health: the standard service, for the whole server and for ours.
     health = health_pb2_grpc.HealthStub(channel)

@@ -16,6 +16,8 @@ pub struct Pki {
     pub server_key: PathBuf,
     pub client_cert: PathBuf,
     pub client_key: PathBuf,
+    /// A CA unrelated to the server's, and a client certificate it signed.
+    pub rogue_ca: PathBuf,
     pub rogue_cert: PathBuf,
     pub rogue_key: PathBuf,
 }
@@ -51,7 +53,7 @@ fn leaf(
 impl Pki {
     pub fn write(dir: &Path) -> Pki {
         let (ca_pem, ca) = authority("wmunit test CA");
-        let (_, rogue_ca) = authority("someone else's CA");
+        let (rogue_ca_pem, rogue_ca) = authority("someone else's CA");
         let (server_cert, server_key) = leaf(
             &["localhost", "127.0.0.1"],
             ExtendedKeyUsagePurpose::ServerAuth,
@@ -71,6 +73,7 @@ impl Pki {
             server_key: put("server.key", &server_key),
             client_cert: put("client.pem", &client_cert),
             client_key: put("client.key", &client_key),
+            rogue_ca: put("rogue-ca.pem", &rogue_ca_pem),
             rogue_cert: put("rogue.pem", &rogue_cert),
             rogue_key: put("rogue.key", &rogue_key),
         }
