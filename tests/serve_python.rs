@@ -14,7 +14,7 @@ use std::process::Command;
 
 use serve_support::TestServer;
 use serve_support::pki::Pki;
-use wmunit_server::{Auth, OpenService, ServerConfig, ServerTls};
+use wmunit_server::{Auth, OpenService, ServerConfig};
 
 fn python() -> String {
     std::env::var("WMUNIT_PYTHON").unwrap_or_else(|_| "python3".into())
@@ -38,8 +38,9 @@ fn python_has_grpc(python: &str) -> Result<(), String> {
     }
 }
 
-/// Runs the script against `s` with `extra` arguments, or skips (see the module docs).
-fn run_script(test: &str, s: &TestServer, server: &str, extra: &[&Path]) {
+/// Runs the script against the server at `server` (host:port) with `extra` (CA and token files), or
+/// skips (see the module docs).
+fn run_script(test: &str, server: &str, extra: &[&Path]) {
     let py = python();
     if let Err(why) = python_has_grpc(&py) {
         let msg = format!(
@@ -72,14 +73,13 @@ fn run_script(test: &str, s: &TestServer, server: &str, extra: &[&Path]) {
     );
     assert!(stdout.contains("passed, 0 failed"), "{stdout}");
     eprintln!("{stdout}");
-    let _ = s;
 }
 
 #[test]
 fn python_grpcio_client_drives_the_server() {
     let s = TestServer::start(ServerConfig::default());
     let server = s.url.trim_start_matches("http://").to_string();
-    run_script("python_grpcio_client_drives_the_server", &s, &server, &[]);
+    run_script("python_grpcio_client_drives_the_server", &server, &[]);
     s.shutdown();
 }
 
@@ -92,11 +92,7 @@ fn python_grpcio_client_connects_over_tls_with_a_token() {
     let token = dir.path().join("token.txt");
     std::fs::write(&token, "py-token-1\n").unwrap();
     let s = TestServer::start(ServerConfig {
-        tls: Some(ServerTls::from_pem(
-            Pki::read(&pki.server_cert),
-            Pki::read(&pki.server_key),
-            None,
-        )),
+        tls: Some(pki.server_tls(false)),
         auth: Some(
             Auth::from_file(&token, vec![OpenService::Health, OpenService::Reflection]).unwrap(),
         ),
@@ -105,7 +101,6 @@ fn python_grpcio_client_connects_over_tls_with_a_token() {
     let port = s.url.rsplit(':').next().unwrap().to_string();
     run_script(
         "python_grpcio_client_connects_over_tls_with_a_token",
-        &s,
         &format!("localhost:{port}"),
         &[&pki.ca, &token],
     );

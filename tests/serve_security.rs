@@ -19,11 +19,7 @@ use wmunit_server::{Auth, OpenService, ServerConfig, ServerTls};
 
 fn tls_server(pki: &Pki, mutual: bool, auth: Option<Auth>) -> TestServer {
     TestServer::start(ServerConfig {
-        tls: Some(ServerTls::from_pem(
-            Pki::read(&pki.server_cert),
-            Pki::read(&pki.server_key),
-            mutual.then(|| Pki::read(&pki.ca)),
-        )),
+        tls: Some(pki.server_tls(mutual)),
         auth,
         ..ServerConfig::default()
     })

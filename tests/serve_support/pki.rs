@@ -82,4 +82,13 @@ impl Pki {
     pub fn read(p: &Path) -> Vec<u8> {
         std::fs::read(p).unwrap()
     }
+
+    /// The server's TLS settings; with `mutual`, clients need a certificate from the CA.
+    pub fn server_tls(&self, mutual: bool) -> wmunit_server::ServerTls {
+        wmunit_server::ServerTls::from_pem(
+            Pki::read(&self.server_cert),
+            Pki::read(&self.server_key),
+            mutual.then(|| Pki::read(&self.ca)),
+        )
+    }
 }
