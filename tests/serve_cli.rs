@@ -1,6 +1,7 @@
 #![allow(clippy::unwrap_used)]
 //! `wmunit serve` itself, the command a user runs: it serves a checkpoint and, on SIGTERM, lets
-//! the rollout in flight finish, refuses new ones and exits cleanly. (Its own test binary, since
+//! the rollout in flight finish, ends open Interact sessions with UNAVAILABLE, refuses new work
+//! and exits cleanly. (Its own test binary, since
 //! the test sends SIGTERM to its own process, which the server's handler catches.)
 
 mod serve_support;
@@ -8,7 +9,7 @@ mod serve_support;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use serve_support::{collect, request};
+use serve_support::{Session, collect, request, session_messages};
 use tonic::transport::Endpoint;
 use wmunit_model::wm::{CondMode, tiny::write_tiny_checkpoint};
 use wmunit_proto::v1 as pb;
@@ -93,13 +94,26 @@ fn serve_runs_until_sigterm_and_drains_in_flight_rollouts() {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     });
+    // An Interact session that has had one chunk and waits for the next when SIGTERM arrives.
+    let messages = session_messages(&request(&info, 2, 3, 1));
+    let mut session = rt.block_on(async {
+        let mut s = Session::open(&mut client, messages[0].clone())
+            .await
+            .unwrap();
+        s.send(messages[1].clone()).await;
+        assert!(s.next().await.unwrap().is_some());
+        s
+    });
+    let session_end = rt.spawn(async move { session.next().await });
     let kill = std::process::Command::new("kill")
         .args(["-TERM", &std::process::id().to_string()])
         .status()
         .unwrap();
     assert!(kill.success());
-    // The rollout in flight runs to its end.
+    // The rollout in flight runs to its end; the session is told the server is going away.
     assert_eq!(rt.block_on(in_flight).unwrap().unwrap(), 6);
+    let e = rt.block_on(session_end).unwrap().err().unwrap();
+    assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
     // The command returns success, and nothing listens any more.
     assert_eq!(server.join().unwrap(), ExitCode::SUCCESS);
     let refused = rt.block_on(async {

@@ -4,16 +4,17 @@
 //! (against the tiny checkpoint's real model info); none may panic, every refusal must name a
 //! field, every acceptance must satisfy the engine's preconditions. Then a sample of them goes
 //! through a real server, whose answer must agree with the local verdict and never be anything
-//! but a complete stream or INVALID_ARGUMENT.
+//! but a complete stream or INVALID_ARGUMENT. The same for Interact messages: the opening and the
+//! action chunks of a session.
 
 mod serve_support;
 
 use std::time::{Duration, Instant};
 
 use prost::Message;
-use serve_support::{TestServer, collect, png, request};
+use serve_support::{Session, TestServer, collect, png, request, session_messages};
 use wmunit_proto::v1 as pb;
-use wmunit_server::convert::{Invalid, Limits, rollout_spec};
+use wmunit_server::convert::{Invalid, Limits, chunk_spec, rollout_spec, session_spec};
 use wmunit_server::{Engine, EngineInfo, ServerConfig};
 
 /// xorshift64*: a seeded, dependency-free generator.
@@ -181,7 +182,12 @@ fn check(info: &EngineInfo, r: &pb::RolloutRequest) -> Result<(), Invalid> {
 #[test]
 fn decoding_and_validation_never_panic_and_always_name_the_field() {
     let (info, _dir) = tiny_info();
-    let pinfo = wmunit_server::convert::model_info(&info, &Limits::default(), 1, 1, 1 << 20);
+    let pinfo = wmunit_server::convert::model_info(
+        &info,
+        &Limits::default(),
+        &wmunit_server::scheduler::SchedulerConfig::default(),
+        1 << 20,
+    );
     let valid = request(&pinfo, 2, 1, 1);
     let encoded = valid.encode_to_vec();
     let mut rng = Rng(0x5eed_1234_abcd_ef01);
@@ -319,4 +325,206 @@ fn the_server_agrees_with_validation_on_mutated_requests() {
     let m = s.metrics();
     assert_eq!(m.rollouts_failed, 0, "{m:?}");
     s.shutdown();
+}
+
+/// Field-level mutations of a session's action chunk.
+fn mutate_chunk(rng: &mut Rng, c: &mut pb::ActionChunk, state_dim: usize) {
+    for _ in 0..=rng.below(2) {
+        match rng.below(7) {
+            0 => c.actions = None,
+            1 => {
+                if let Some(a) = c.actions.as_mut() {
+                    let i = rng.below(a.shape.len() as u64 + 1) as usize;
+                    if i < a.shape.len() {
+                        a.shape[i] = rng.below(20) as u32;
+                    } else {
+                        a.shape.push(1);
+                    }
+                }
+            }
+            2 => {
+                if let Some(a) = c.actions.as_mut() {
+                    let n = rng.below(a.data.len() as u64 * 2) as usize;
+                    a.data.resize(n, 0.1);
+                }
+            }
+            3 => {
+                if let Some(a) = c.actions.as_mut()
+                    && !a.data.is_empty()
+                {
+                    let i = rng.below(a.data.len() as u64) as usize;
+                    a.data[i] = rng.float();
+                }
+            }
+            4 => c.state = (0..rng.below(state_dim as u64 * 2)).map(|_| 0.2).collect(),
+            5 => c.state = (0..state_dim).map(|_| rng.float()).collect(),
+            _ => c.state.clear(),
+        }
+    }
+}
+
+fn chunk_of(m: &pb::InteractRequest) -> pb::ActionChunk {
+    match &m.message {
+        Some(pb::interact_request::Message::Chunk(c)) => c.clone(),
+        _ => panic!("not a chunk"),
+    }
+}
+
+#[test]
+fn session_messages_never_panic_and_always_name_the_field() {
+    let (info, _dir) = tiny_info();
+    let pinfo = wmunit_server::convert::model_info(
+        &info,
+        &Limits::default(),
+        &wmunit_server::scheduler::SchedulerConfig::default(),
+        1 << 20,
+    );
+    let valid = request(&pinfo, 1, 1, 1);
+    let state_dim = valid.state.len();
+    let messages = session_messages(&valid);
+    let encoded: Vec<Vec<u8>> = messages.iter().map(|m| m.encode_to_vec()).collect();
+    let mut rng = Rng(0xfeed_0bad_cafe_0001);
+    let t = Instant::now();
+    let (mut n, mut accepted, mut decoded) = (0usize, 0usize, 0usize);
+    while t.elapsed() < Duration::from_secs(3) && n < 100_000 {
+        n += 1;
+        let bytes: Vec<u8> = match rng.below(3) {
+            0 => (0..rng.below(200)).map(|_| rng.next() as u8).collect(),
+            1 => {
+                let mut b = encoded[rng.below(2) as usize].clone();
+                for _ in 0..=rng.below(4) {
+                    let i = rng.below(b.len() as u64) as usize;
+                    match rng.below(3) {
+                        0 => b[i] ^= 1 << rng.below(8),
+                        1 => {
+                            b.remove(i);
+                        }
+                        _ => b.insert(i, rng.next() as u8),
+                    }
+                }
+                b
+            }
+            _ => {
+                let mut c = chunk_of(&messages[1]);
+                mutate_chunk(&mut rng, &mut c, state_dim);
+                pb::InteractRequest {
+                    message: Some(pb::interact_request::Message::Chunk(c)),
+                }
+                .encode_to_vec()
+            }
+        };
+        let Ok(m) = pb::InteractRequest::decode(bytes.as_slice()) else {
+            continue;
+        };
+        decoded += 1;
+        let verdict = match &m.message {
+            Some(pb::interact_request::Message::Open(o)) => {
+                session_spec(o, &info, &Limits::default()).map(|(spec, _)| {
+                    assert_eq!(
+                        spec.observation.dimensions(),
+                        (info.width as u32, info.height as u32)
+                    );
+                    assert!(spec.state.iter().all(|v| v.is_finite()));
+                })
+            }
+            Some(pb::interact_request::Message::Chunk(c)) => {
+                chunk_spec(c, &info, "tabletop_humanoid").map(|spec| {
+                    let e = info.embodiment(Some("tabletop_humanoid"), None).unwrap();
+                    assert_eq!(spec.actions.len(), info.horizon * e.action_dim);
+                    assert!(spec.state.as_ref().is_none_or(|s| s.len() == e.state_dim));
+                    assert!(
+                        spec.actions
+                            .iter()
+                            .chain(spec.state.iter().flatten())
+                            .all(|v| v.is_finite())
+                    );
+                })
+            }
+            None => continue,
+        };
+        match verdict {
+            Ok(()) => accepted += 1,
+            Err(e) => assert!(!e.field.is_empty() && !e.expected.is_empty(), "{e:?}"),
+        }
+    }
+    eprintln!("fuzzed {n} session messages: {decoded} decoded, {accepted} valid");
+    assert!(n >= 1000, "only {n} inputs in the time budget");
+    assert!(
+        accepted > 0 && accepted < decoded,
+        "{accepted} of {decoded} valid"
+    );
+}
+
+#[test]
+fn the_server_agrees_with_validation_on_mutated_session_chunks() {
+    let s = TestServer::start(ServerConfig {
+        max_batch: 4,
+        max_sessions: 4,
+        ..ServerConfig::default()
+    });
+    let pinfo = s.info();
+    let (info, _dir) = tiny_info();
+    let valid = request(&pinfo, 1, 3, 1);
+    let state_dim = valid.state.len();
+    let messages = session_messages(&valid);
+    let mut rng = Rng(7);
+    let mut c = s.client();
+    let (mut ok, mut invalid) = (0, 0);
+    for i in 0..60 {
+        let mut chunk = chunk_of(&messages[1]);
+        mutate_chunk(&mut rng, &mut chunk, state_dim);
+        let local = chunk_spec(&chunk, &info, "tabletop_humanoid");
+        let answer = s.rt.block_on(async {
+            let mut session = Session::open(&mut c, messages[0].clone()).await.unwrap();
+            // A good chunk first, so the bad one comes mid-session (message 2).
+            session.send(messages[1].clone()).await;
+            assert!(session.next().await.unwrap().is_some());
+            session
+                .send(pb::InteractRequest {
+                    message: Some(pb::interact_request::Message::Chunk(chunk.clone())),
+                })
+                .await;
+            let r = tokio::time::timeout(Duration::from_secs(30), session.next()).await;
+            r.unwrap_or_else(|_| panic!("chunk {i} hung: {chunk:?}"))
+        });
+        match (local, answer) {
+            (Ok(_), Ok(Some(reply))) => {
+                assert_eq!(reply.index, 1);
+                ok += 1;
+            }
+            (Err(e), Err(status)) => {
+                assert_eq!(
+                    status.code(),
+                    tonic::Code::InvalidArgument,
+                    "chunk {i}: {status:?}"
+                );
+                let want = format!("message 2: {}", e.field);
+                assert!(
+                    status.message().starts_with(&want),
+                    "chunk {i}: {} vs {want}",
+                    status.message()
+                );
+                invalid += 1;
+            }
+            (Ok(_), Err(status)) => {
+                // The engine may still refuse what the wire layer accepts; only as a bad message.
+                assert_eq!(
+                    status.code(),
+                    tonic::Code::InvalidArgument,
+                    "chunk {i}: {status:?}"
+                );
+                assert!(
+                    status.message().starts_with("message 2: "),
+                    "{}",
+                    status.message()
+                );
+                invalid += 1;
+            }
+            (l, a) => panic!("chunk {i}: local {l:?}, server {a:?}"),
+        }
+    }
+    eprintln!("{ok} valid and {invalid} invalid session chunks answered as expected");
+    assert!(ok > 0 && invalid > 0);
+    let m = s.metrics();
+    assert_eq!(m.sessions_failed, 0, "{m:?}");
 }

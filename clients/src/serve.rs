@@ -4,8 +4,9 @@
 //! wmunit serve --checkpoint ckpt/wm --addr 127.0.0.1:50051 [--max-batch 8] [--max-queue 32]
 //! ```
 //!
-//! Stops on SIGTERM or ctrl-c: new rollouts are refused (UNAVAILABLE), running ones finish within
-//! `--shutdown-grace-s`, the rest end with UNAVAILABLE.
+//! Stops on SIGTERM or ctrl-c: new rollouts and sessions are refused (UNAVAILABLE), running
+//! rollouts finish within `--shutdown-grace-s`, open Interact sessions finish the chunks they were
+//! given and end with UNAVAILABLE, the rest end with UNAVAILABLE.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -46,6 +47,16 @@ pub struct ServeArgs {
     /// Chunks buffered per stream for clients that read slowly.
     #[arg(long, default_value_t = 4)]
     stream_buffer: usize,
+    /// Interact sessions open at once; more get RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 16)]
+    max_sessions: usize,
+    /// Most chunks one Interact session may generate.
+    #[arg(long, default_value_t = 10_000)]
+    max_session_chunks: usize,
+    /// Seconds an Interact session may wait for its next chunk before it is closed (its memory
+    /// freed).
+    #[arg(long, default_value_t = 60.0)]
+    session_idle_timeout_s: f64,
     /// Seconds in-flight rollouts may run on after SIGTERM/ctrl-c before they are cancelled.
     #[arg(long, default_value_t = 30.0)]
     shutdown_grace_s: f64,
@@ -133,6 +144,12 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if !(args.shutdown_grace_s.is_finite() && args.shutdown_grace_s >= 0.0) {
         bail!("--shutdown-grace-s must be a non-negative number of seconds");
     }
+    if !(args.session_idle_timeout_s.is_finite() && args.session_idle_timeout_s > 0.0) {
+        bail!(
+            "--session-idle-timeout-s must be a positive number of seconds, got {}",
+            args.session_idle_timeout_s
+        );
+    }
     // Security files are checked before the model loads: a typo fails in a second, not a minute.
     let (tls, auth) = security(&args)?;
     let model = load_model(&args.checkpoint, &args.device)?;
@@ -151,6 +168,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         max_queue: args.max_queue,
         max_message_bytes: args.max_message_mib.max(1) << 20,
         stream_buffer: args.stream_buffer.max(1),
+        max_sessions: args.max_sessions,
+        max_session_chunks: args.max_session_chunks.max(1),
+        session_idle_timeout: Duration::from_secs_f64(args.session_idle_timeout_s),
         limits: Limits {
             max_chunks: args.max_chunks.max(1),
             max_steps: args.max_steps.max(1),

@@ -9,7 +9,10 @@ use image::{ImageFormat, ImageReader};
 use wmunit_proto::v1 as pb;
 use wmunit_video::Frame;
 
-use crate::engine::{CondMode, EmbodimentInfo, EncodeSpec, Encoding, EngineInfo, RolloutSpec};
+use crate::engine::{
+    ChunkSpec, CondMode, EmbodimentInfo, EncodeSpec, Encoding, EngineInfo, RolloutSpec, SessionSpec,
+};
+use crate::scheduler::SchedulerConfig;
 
 /// A request field that is wrong, and what it should have been.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -81,8 +84,7 @@ fn to_u32(v: usize) -> u32 {
 pub fn model_info(
     info: &EngineInfo,
     limits: &Limits,
-    max_batch: usize,
-    max_queue: usize,
+    scheduler: &SchedulerConfig,
     max_message_bytes: usize,
 ) -> pb::ModelInfo {
     pb::ModelInfo {
@@ -114,9 +116,12 @@ pub fn model_info(
         code_levels: to_u32(info.code_levels),
         backend: info.backend.clone(),
         device: info.device.clone(),
-        max_batch: to_u32(max_batch),
-        max_queue: to_u32(max_queue),
+        max_batch: to_u32(scheduler.max_batch.max(1)),
+        max_queue: to_u32(scheduler.max_queue),
         max_message_bytes: max_message_bytes as u64,
+        max_sessions: to_u32(scheduler.max_sessions),
+        max_session_chunks: to_u32(scheduler.max_session_chunks),
+        session_idle_timeout_s: scheduler.session_idle.as_secs_f64(),
     }
 }
 
@@ -294,6 +299,66 @@ fn tensor(
     Ok(t.data.clone())
 }
 
+/// The sampler and wire options a rollout and a session share; returns the frame encoding.
+/// `prefix` goes before each field's name (`open.` for a session's opening message).
+fn options(
+    prefix: &str,
+    steps: Option<u32>,
+    guidance: Option<f32>,
+    cond_mode: i32,
+    frame_encoding: i32,
+    info: &EngineInfo,
+    limits: &Limits,
+) -> Result<pb::FrameEncoding, Invalid> {
+    if let Some(s) = steps
+        && (s == 0 || s as usize > limits.max_steps)
+    {
+        return Err(Invalid::new(
+            format!("{prefix}steps"),
+            format!(
+                "1 to {} (or absent for the default {}), got {s}",
+                limits.max_steps, info.default_steps
+            ),
+        ));
+    }
+    if let Some(g) = guidance
+        && !(g.is_finite() && (0.0..=limits.max_guidance).contains(&g))
+    {
+        return Err(Invalid::new(
+            format!("{prefix}guidance"),
+            format!(
+                "a finite scale in [0, {}] (or absent for the default {}), got {g}",
+                limits.max_guidance, info.default_guidance
+            ),
+        ));
+    }
+    let Ok(cond) = pb::CondMode::try_from(cond_mode) else {
+        return Err(Invalid::new(
+            format!("{prefix}cond_mode"),
+            format!("a CondMode value, got {cond_mode}"),
+        ));
+    };
+    if let Some(mode) = cond_mode_from_pb(cond)
+        && mode != info.cond_mode
+    {
+        return Err(Invalid::new(
+            format!("{prefix}cond_mode"),
+            format!(
+                "`{}` (the only mode of this checkpoint) or unspecified, got `{mode}`",
+                info.cond_mode
+            ),
+        ));
+    }
+    match pb::FrameEncoding::try_from(frame_encoding) {
+        Ok(pb::FrameEncoding::Unspecified) => Ok(pb::FrameEncoding::Png),
+        Ok(e) => Ok(e),
+        Err(_) => Err(Invalid::new(
+            format!("{prefix}frame_encoding"),
+            format!("PNG or RAW_RGB8, got {frame_encoding}"),
+        )),
+    }
+}
+
 /// Validates a rollout request against the model and the limits. Returns the engine's spec and the
 /// frame encoding the client asked for.
 pub fn rollout_spec(
@@ -309,55 +374,15 @@ pub fn rollout_spec(
             format!("1 to {max_chunks}, got {chunks}"),
         ));
     }
-    if let Some(s) = req.steps
-        && (s == 0 || s as usize > limits.max_steps)
-    {
-        return Err(Invalid::new(
-            "steps",
-            format!(
-                "1 to {} (or absent for the default {}), got {s}",
-                limits.max_steps, info.default_steps
-            ),
-        ));
-    }
-    if let Some(g) = req.guidance
-        && !(g.is_finite() && (0.0..=limits.max_guidance).contains(&g))
-    {
-        return Err(Invalid::new(
-            "guidance",
-            format!(
-                "a finite scale in [0, {}] (or absent for the default {}), got {g}",
-                limits.max_guidance, info.default_guidance
-            ),
-        ));
-    }
-    let Ok(cond) = pb::CondMode::try_from(req.cond_mode) else {
-        return Err(Invalid::new(
-            "cond_mode",
-            format!("a CondMode value, got {}", req.cond_mode),
-        ));
-    };
-    if let Some(mode) = cond_mode_from_pb(cond)
-        && mode != info.cond_mode
-    {
-        return Err(Invalid::new(
-            "cond_mode",
-            format!(
-                "`{}` (the only mode of this checkpoint) or unspecified, got `{mode}`",
-                info.cond_mode
-            ),
-        ));
-    }
-    let encoding = match pb::FrameEncoding::try_from(req.frame_encoding) {
-        Ok(pb::FrameEncoding::Unspecified) => pb::FrameEncoding::Png,
-        Ok(e) => e,
-        Err(_) => {
-            return Err(Invalid::new(
-                "frame_encoding",
-                format!("PNG or RAW_RGB8, got {}", req.frame_encoding),
-            ));
-        }
-    };
+    let encoding = options(
+        "",
+        req.steps,
+        req.guidance,
+        req.cond_mode,
+        req.frame_encoding,
+        info,
+        limits,
+    )?;
     let (name, id) = match &req.embodiment {
         Some(pb::rollout_request::Embodiment::EmbodimentName(n)) => (Some(n.as_str()), None),
         Some(pb::rollout_request::Embodiment::EmbodimentId(i)) => (None, Some(*i)),
@@ -385,6 +410,79 @@ pub fn rollout_spec(
         },
         encoding,
     ))
+}
+
+/// Validates an Interact session's opening message. Returns the engine's spec and the frame
+/// encoding; fields are named `open.<field>`.
+pub fn session_spec(
+    open: &pb::SessionOpen,
+    info: &EngineInfo,
+    limits: &Limits,
+) -> Result<(SessionSpec, pb::FrameEncoding), Invalid> {
+    let encoding = options(
+        "open.",
+        open.steps,
+        open.guidance,
+        open.cond_mode,
+        open.frame_encoding,
+        info,
+        limits,
+    )?;
+    let (name, id) = match &open.embodiment {
+        Some(pb::session_open::Embodiment::EmbodimentName(n)) => (Some(n.as_str()), None),
+        Some(pb::session_open::Embodiment::EmbodimentId(i)) => (None, Some(*i)),
+        None => (None, None),
+    };
+    let e = embodiment(info, "open.embodiment", name, id)?;
+    let state = state(e, &open.state, None).map_err(|err| Invalid {
+        field: format!("open.{}", err.field),
+        ..err
+    })?;
+    let observation = decode_image(open.observation.as_ref(), info).map_err(|err| Invalid {
+        field: format!("open.{}", err.field),
+        ..err
+    })?;
+    Ok((
+        SessionSpec {
+            observation,
+            embodiment: e.name.clone(),
+            state,
+            steps: open.steps.map(|s| s as usize),
+            guidance: open.guidance,
+            seed: open.seed,
+        },
+        encoding,
+    ))
+}
+
+/// Validates a session's next chunk for embodiment `embodiment` (the session's, by name);
+/// fields are named `chunk.<field>`.
+pub fn chunk_spec(
+    chunk: &pb::ActionChunk,
+    info: &EngineInfo,
+    embodiment: &str,
+) -> Result<ChunkSpec, Invalid> {
+    let e = info.embodiment(Some(embodiment), None).ok_or_else(|| {
+        Invalid::new(
+            "embodiment",
+            format!("one of the model's, got `{embodiment}`"),
+        )
+    })?;
+    let actions = tensor(
+        "chunk.actions",
+        chunk.actions.as_ref(),
+        "[horizon, action_dim]",
+        &[info.horizon, e.action_dim],
+    )?;
+    let state = if chunk.state.is_empty() {
+        None
+    } else {
+        Some(state(e, &chunk.state, None).map_err(|err| Invalid {
+            field: format!("chunk.{}", err.field),
+            expected: format!("{} (or none, to derive it)", err.expected),
+        })?)
+    };
+    Ok(ChunkSpec { state, actions })
 }
 
 /// Validates an action-encoding request.

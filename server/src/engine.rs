@@ -91,6 +91,27 @@ pub struct RolloutSpec {
     pub seed: u64,
 }
 
+/// A validated Interact opening: a rollout whose chunks arrive one at a time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSpec {
+    pub observation: Frame,
+    pub embodiment: String,
+    /// Raw state at the observation, `state_dim` values.
+    pub state: Vec<f32>,
+    pub steps: Option<usize>,
+    pub guidance: Option<f32>,
+    pub seed: u64,
+}
+
+/// A validated next chunk of a session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkSpec {
+    /// Raw state at the chunk's start; `None` = derived as in a rollout given one state.
+    pub state: Option<Vec<f32>>,
+    /// Raw actions `[horizon, action_dim]`.
+    pub actions: Vec<f32>,
+}
+
 /// A validated action-encoding request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EncodeSpec {
@@ -141,6 +162,13 @@ pub trait Engine: Send + 'static {
     /// Checks the request against the model and prepares it (encodes the observation); generates
     /// nothing yet.
     fn start(&mut self, spec: RolloutSpec) -> Result<Self::Rollout, EngineError>;
+
+    /// Opens an interactive session: a rollout with no chunk yet.
+    fn open(&mut self, spec: SessionSpec) -> Result<Self::Rollout, EngineError>;
+
+    /// Appends a session's next chunk; the next [`Engine::step`] including it generates it.
+    /// `start` then one `extend` per chunk must equal `start` with every chunk.
+    fn extend(&mut self, rollout: &mut Self::Rollout, chunk: ChunkSpec) -> Result<(), EngineError>;
 
     /// The next chunk of every rollout in `batch` in one batched forward pass: one list of frames
     /// per rollout, in order. A rollout's frames depend on its own request and seed only.

@@ -7,8 +7,8 @@ use std::time::Duration;
 use wmunit_video::Frame;
 
 use crate::engine::{
-    CondMode, EmbodimentInfo, EncodeSpec, Encoding, Engine, EngineError, EngineInfo, RolloutSpec,
-    RolloutState,
+    ChunkSpec, CondMode, EmbodimentInfo, EncodeSpec, Encoding, Engine, EngineError, EngineInfo,
+    RolloutSpec, RolloutState, SessionSpec,
 };
 
 const SIZE: usize = 16;
@@ -64,6 +64,26 @@ pub fn fake_spec(chunks: usize, seed: u64) -> RolloutSpec {
         steps: None,
         guidance: None,
         seed,
+    }
+}
+
+/// A valid session opening for the first embodiment.
+pub fn fake_session(seed: u64) -> SessionSpec {
+    SessionSpec {
+        observation: Frame::new(SIZE as u32, SIZE as u32),
+        embodiment: "tabletop_human".into(),
+        state: vec![0.0; 3],
+        steps: None,
+        guidance: None,
+        seed,
+    }
+}
+
+/// A valid chunk for the first embodiment.
+pub fn fake_chunk() -> ChunkSpec {
+    ChunkSpec {
+        state: None,
+        actions: vec![0.0; HORIZON * 3],
     }
 }
 
@@ -132,6 +152,25 @@ impl Engine for FakeEngine {
             total: spec.chunks,
             done: 0,
         })
+    }
+
+    fn open(&mut self, spec: SessionSpec) -> Result<FakeRollout, EngineError> {
+        Ok(FakeRollout {
+            seed: spec.seed,
+            total: 0,
+            done: 0,
+        })
+    }
+
+    fn extend(&mut self, rollout: &mut FakeRollout, chunk: ChunkSpec) -> Result<(), EngineError> {
+        if chunk.actions.len() != HORIZON * 3 {
+            return Err(EngineError::Invalid {
+                field: "actions".into(),
+                expected: format!("{} values, got {}", HORIZON * 3, chunk.actions.len()),
+            });
+        }
+        rollout.total += 1;
+        Ok(())
     }
 
     fn step(&mut self, batch: &mut [&mut FakeRollout]) -> Result<Vec<Vec<Frame>>, EngineError> {

@@ -54,6 +54,12 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// Chunks buffered per stream for a client that reads slowly.
     pub stream_buffer: usize,
+    /// Interact sessions open at once before new ones get RESOURCE_EXHAUSTED.
+    pub max_sessions: usize,
+    /// Chunks one Interact session may generate.
+    pub max_session_chunks: usize,
+    /// How long an Interact session may wait for its next chunk before it is closed.
+    pub session_idle_timeout: Duration,
     pub limits: Limits,
     /// On shutdown, how long in-flight rollouts may run on before they are cancelled.
     pub shutdown_grace: Duration,
@@ -72,6 +78,9 @@ impl Default for ServerConfig {
             max_queue: 32,
             max_message_bytes: 4 << 20,
             stream_buffer: 4,
+            max_sessions: 16,
+            max_session_chunks: 10_000,
+            session_idle_timeout: Duration::from_secs(60),
             limits: Limits::default(),
             shutdown_grace: Duration::from_secs(30),
             metrics_addr: None,
@@ -110,22 +119,21 @@ pub async fn serve<E: Engine>(
         max_chunks: config.limits.max_chunks.min(info.max_chunks),
         ..config.limits.clone()
     };
-    let scheduler = Scheduler::start(
-        engine,
-        SchedulerConfig {
-            max_batch: config.max_batch,
-            max_queue: config.max_queue,
-            stream_buffer: config.stream_buffer,
-        },
-        metrics.clone(),
-    )
-    .map_err(ServeError::Thread)?;
+    let scheduler_config = SchedulerConfig {
+        max_batch: config.max_batch,
+        max_queue: config.max_queue,
+        stream_buffer: config.stream_buffer,
+        max_sessions: config.max_sessions,
+        max_session_chunks: config.max_session_chunks,
+        session_idle: config.session_idle_timeout,
+    };
+    let scheduler =
+        Scheduler::start(engine, scheduler_config, metrics.clone()).map_err(ServeError::Thread)?;
     let service = WorldModelService {
         model_info: convert::model_info(
             &info,
             &limits,
-            config.max_batch.max(1),
-            config.max_queue,
+            &scheduler_config,
             config.max_message_bytes,
         ),
         info: Arc::new(info),

@@ -54,6 +54,7 @@ struct Histograms {
     step: Histogram,
     batch: Histogram,
     rollout: Histogram,
+    session_chunk: Histogram,
     first_request: Option<Instant>,
 }
 
@@ -74,6 +75,14 @@ pub struct Metrics {
     pub active: AtomicU64,
     pub chunks_generated: AtomicU64,
     pub frames_generated: AtomicU64,
+    pub sessions_opened: AtomicU64,
+    pub sessions_refused: AtomicU64,
+    pub sessions_completed: AtomicU64,
+    pub sessions_cancelled: AtomicU64,
+    pub sessions_timed_out: AtomicU64,
+    pub sessions_invalid: AtomicU64,
+    pub sessions_failed: AtomicU64,
+    pub sessions_open: AtomicU64,
     hist: Mutex<Histograms>,
 }
 
@@ -104,11 +113,20 @@ impl Metrics {
             active: AtomicU64::new(0),
             chunks_generated: AtomicU64::new(0),
             frames_generated: AtomicU64::new(0),
+            sessions_opened: AtomicU64::new(0),
+            sessions_refused: AtomicU64::new(0),
+            sessions_completed: AtomicU64::new(0),
+            sessions_cancelled: AtomicU64::new(0),
+            sessions_timed_out: AtomicU64::new(0),
+            sessions_invalid: AtomicU64::new(0),
+            sessions_failed: AtomicU64::new(0),
+            sessions_open: AtomicU64::new(0),
             hist: Mutex::new(Histograms {
                 ttfc: Histogram::new(LATENCY_BOUNDS_MS),
                 step: Histogram::new(LATENCY_BOUNDS_MS),
                 batch: Histogram::new(BATCH_BOUNDS),
                 rollout: Histogram::new(LATENCY_BOUNDS_MS),
+                session_chunk: Histogram::new(LATENCY_BOUNDS_MS),
                 first_request: None,
             }),
         }
@@ -134,6 +152,18 @@ impl Metrics {
     pub fn set_queue(&self, queued: usize, active: usize) {
         self.queue_depth.store(queued as u64, Ordering::Relaxed);
         self.active.store(active as u64, Ordering::Relaxed);
+    }
+
+    pub fn set_sessions(&self, open: usize) {
+        self.sessions_open.store(open as u64, Ordering::Relaxed);
+    }
+
+    /// A session's chunk was sent, `ms` after its message arrived.
+    pub fn session_chunk(&self, ms: f64) {
+        self.with_hist(|h| {
+            h.first_request.get_or_insert_with(Instant::now);
+            h.session_chunk.observe(ms);
+        });
     }
 
     pub fn step(&self, ms: f64, batch: usize, frames: usize) {
@@ -184,6 +214,15 @@ impl Metrics {
             step_ms: Some(h.step.to_pb()),
             batch_size: Some(h.batch.to_pb()),
             rollout_ms: Some(h.rollout.to_pb()),
+            sessions_opened: get(&self.sessions_opened),
+            sessions_refused: get(&self.sessions_refused),
+            sessions_completed: get(&self.sessions_completed),
+            sessions_cancelled: get(&self.sessions_cancelled),
+            sessions_timed_out: get(&self.sessions_timed_out),
+            sessions_invalid: get(&self.sessions_invalid),
+            sessions_failed: get(&self.sessions_failed),
+            sessions_open: u32::try_from(get(&self.sessions_open)).unwrap_or(u32::MAX),
+            session_chunk_ms: Some(h.session_chunk.to_pb()),
         }
     }
 }

@@ -82,6 +82,38 @@ impl Collector for ServerCollector {
                 ConstCounter::new(v).encode(family.encode_family(&labels)?)?;
             }
         }
+        let session_outcomes = [
+            ("refused", m.sessions_refused),
+            ("completed", m.sessions_completed),
+            ("cancelled", m.sessions_cancelled),
+            ("timed_out", m.sessions_timed_out),
+            ("invalid", m.sessions_invalid),
+            ("failed", m.sessions_failed),
+        ];
+        {
+            let mut family = e.encode_descriptor(
+                "wmunit_sessions_finished",
+                "Interact sessions that ended (or were refused), by outcome.",
+                None,
+                MetricType::Counter,
+            )?;
+            for (outcome, v) in session_outcomes {
+                let labels = [("outcome", outcome)];
+                ConstCounter::new(v).encode(family.encode_family(&labels)?)?;
+            }
+        }
+        counter(
+            &mut e,
+            "wmunit_sessions_opened",
+            "Interact sessions admitted.",
+            m.sessions_opened,
+        )?;
+        gauge(
+            &mut e,
+            "wmunit_sessions_open",
+            "Interact sessions open now.",
+            f64::from(m.sessions_open),
+        )?;
         counter(
             &mut e,
             "wmunit_rollouts_received",
@@ -157,6 +189,13 @@ impl Collector for ServerCollector {
             "From a rollout's arrival to its last chunk.",
             m.rollout_ms.as_ref(),
             1000.0,
+        )?;
+        histogram(
+            &mut e,
+            "wmunit_session_chunk_seconds",
+            "From an Interact chunk message's arrival to its frames being sent.",
+            m.session_chunk_ms.as_ref(),
+            1000.0,
         )
     }
 }
@@ -228,5 +267,7 @@ mod tests {
         assert!(text.contains("wmunit_chunk_step_seconds_bucket{le=\"0.1\"} 2"));
         assert!(text.contains("wmunit_chunk_step_seconds_bucket{le=\"+Inf\"} 2"));
         assert!(text.contains("wmunit_chunk_step_seconds_count 2"));
+        assert!(text.contains("wmunit_sessions_finished_total{outcome=\"timed_out\"} 0"));
+        assert!(text.contains("wmunit_sessions_open 0"));
     }
 }

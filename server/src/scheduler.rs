@@ -10,8 +10,14 @@
 //!   the final error, so a stream never ends silently.
 //! - Before every step, rollouts whose client went away (stream dropped) or whose deadline passed
 //!   leave the batch: their slot is free within one chunk.
+//! - Interactive sessions ([`Scheduler::open_session`]) are rollouts whose chunks arrive one at a
+//!   time ([`Scheduler::session_input`]). They are capped apart from rollouts (`max_sessions`), sit
+//!   outside the batch while they wait for their next chunk, and join the same batched steps as
+//!   rollouts when they have one; a step takes the `max_batch` candidates that waited longest. A
+//!   session that waits longer than `session_idle` for its next chunk is closed.
 //! - Shutdown: [`Scheduler::begin_shutdown`] refuses new work and lets running and queued
-//!   rollouts finish; [`Scheduler::cancel_all`] ends them with UNAVAILABLE.
+//!   rollouts finish (sessions finish the chunks they were given, then end with UNAVAILABLE);
+//!   [`Scheduler::cancel_all`] ends them with UNAVAILABLE.
 
 use std::collections::VecDeque;
 use std::panic::AssertUnwindSafe;
@@ -24,7 +30,9 @@ use tonic::Status;
 use tracing::{debug, info, warn};
 use wmunit_video::Frame;
 
-use crate::engine::{EncodeSpec, Encoding, Engine, EngineError, RolloutSpec, RolloutState};
+use crate::engine::{
+    ChunkSpec, EncodeSpec, Encoding, Engine, EngineError, RolloutSpec, RolloutState, SessionSpec,
+};
 use crate::metrics::Metrics;
 
 /// One generated chunk on its way to the client.
@@ -38,6 +46,9 @@ pub struct ChunkOut {
     /// The forward pass that made this chunk.
     pub compute_ms: f64,
     pub batch_size: usize,
+    /// When the request for this chunk arrived: the rollout's request, or the session's
+    /// chunk message.
+    pub requested: Instant,
 }
 
 pub type ChunkResult = Result<ChunkOut, Status>;
@@ -52,6 +63,35 @@ pub struct Job {
     pub tx: mpsc::Sender<ChunkResult>,
 }
 
+/// A validated session opening waiting to be admitted.
+pub struct SessionJob {
+    pub id: u64,
+    pub spec: SessionSpec,
+    pub received: Instant,
+    /// The call's deadline (for the whole session).
+    pub deadline: Option<Instant>,
+    /// Made by [`stream_channel`].
+    pub tx: mpsc::Sender<ChunkResult>,
+}
+
+/// What the client of session `id` did since it opened.
+#[derive(Debug)]
+pub enum SessionInput {
+    /// Its next chunk, the request stream's message `index` (0 is the opening).
+    Chunk {
+        id: u64,
+        index: usize,
+        chunk: ChunkSpec,
+        received: Instant,
+    },
+    /// It closed its request stream: end the session after the chunks it was given.
+    Close { id: u64 },
+    /// Its request stream broke (the client went away).
+    Cancel { id: u64 },
+    /// It sent a message that failed validation: end the session with `status`.
+    Fail { id: u64, status: Status },
+}
+
 /// The channel of one rollout's chunks: `buffer` chunks plus the place kept for the final error.
 pub fn stream_channel(buffer: usize) -> (mpsc::Sender<ChunkResult>, mpsc::Receiver<ChunkResult>) {
     mpsc::channel(buffer.max(1) + 1)
@@ -63,12 +103,16 @@ pub enum SubmitError {
     Busy(usize),
     #[error("the server is shutting down")]
     ShuttingDown,
+    #[error("the server has {0} interactive sessions open, the most it takes")]
+    SessionsFull(usize),
 }
 
 impl From<SubmitError> for Status {
     fn from(e: SubmitError) -> Status {
         match e {
-            SubmitError::Busy(_) => Status::resource_exhausted(format!("{e}; retry later")),
+            SubmitError::Busy(_) | SubmitError::SessionsFull(_) => {
+                Status::resource_exhausted(format!("{e}; retry later"))
+            }
             SubmitError::ShuttingDown => Status::unavailable(e.to_string()),
         }
     }
@@ -79,6 +123,25 @@ pub struct SchedulerConfig {
     pub max_batch: usize,
     pub max_queue: usize,
     pub stream_buffer: usize,
+    /// Interactive sessions open at once.
+    pub max_sessions: usize,
+    /// Chunks one session may generate.
+    pub max_session_chunks: usize,
+    /// How long a session may wait for its next chunk before it is closed.
+    pub session_idle: Duration,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> SchedulerConfig {
+        SchedulerConfig {
+            max_batch: 8,
+            max_queue: 32,
+            stream_buffer: 4,
+            max_sessions: 16,
+            max_session_chunks: 10_000,
+            session_idle: Duration::from_secs(60),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -94,8 +157,12 @@ type EncodeReply = oneshot::Sender<Result<Encoding, EngineError>>;
 struct Queue {
     pending: VecDeque<Job>,
     encodes: VecDeque<(EncodeSpec, EncodeReply)>,
+    sessions_pending: VecDeque<SessionJob>,
+    inputs: VecDeque<SessionInput>,
     /// Rollouts in the running batch (written by the scheduler thread).
     active: usize,
+    /// Sessions open or waiting to open (for the cap).
+    sessions: usize,
     phase: Phase,
 }
 
@@ -135,7 +202,10 @@ impl Scheduler {
             queue: Mutex::new(Queue {
                 pending: VecDeque::new(),
                 encodes: VecDeque::new(),
+                sessions_pending: VecDeque::new(),
+                inputs: VecDeque::new(),
                 active: 0,
+                sessions: 0,
                 phase: Phase::Running,
             }),
             wake: Condvar::new(),
@@ -168,6 +238,36 @@ impl Scheduler {
         drop(q);
         self.shared.wake.notify_all();
         Ok(())
+    }
+
+    /// Opens an interactive session, or refuses when `max_sessions` are open or the server is
+    /// stopping.
+    pub fn open_session(&self, job: SessionJob) -> Result<(), SubmitError> {
+        let mut q = self.shared.lock();
+        if q.phase != Phase::Running {
+            return Err(SubmitError::ShuttingDown);
+        }
+        if q.sessions >= self.shared.config.max_sessions {
+            return Err(SubmitError::SessionsFull(q.sessions));
+        }
+        q.sessions += 1;
+        self.shared.metrics.set_sessions(q.sessions);
+        q.sessions_pending.push_back(job);
+        drop(q);
+        self.shared.wake.notify_all();
+        Ok(())
+    }
+
+    /// Hands a session's next message (or its end) to the engine thread. Inputs of sessions that
+    /// already ended are dropped.
+    pub fn session_input(&self, input: SessionInput) {
+        let mut q = self.shared.lock();
+        if q.phase == Phase::Stopped {
+            return;
+        }
+        q.inputs.push_back(input);
+        drop(q);
+        self.shared.wake.notify_all();
     }
 
     /// Runs an action encoding on the engine thread, between two batch steps.
@@ -249,6 +349,16 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, EngineError>) -> Result<
     })
 }
 
+/// What a session adds to a rollout in the batch.
+struct Session {
+    /// Since when it has waited for its next chunk (`None` while it has one to generate).
+    idle_since: Option<Instant>,
+    /// The client closed its request stream: end after the chunks it gave.
+    closing: bool,
+    /// Arrival times of the chunks given and not yet generated, oldest first.
+    requested: VecDeque<Instant>,
+}
+
 struct Active<R> {
     id: u64,
     rollout: R,
@@ -256,88 +366,164 @@ struct Active<R> {
     queue_ms: f64,
     deadline: Option<Instant>,
     tx: mpsc::Sender<ChunkResult>,
-    /// Set when the rollout leaves the batch at the end of this round.
+    session: Option<Session>,
+    /// The last round this entry was stepped in (fairness across a full batch).
+    last_round: u64,
+    /// Set when the entry leaves at the end of this round.
     done: bool,
+}
+
+impl<R: RolloutState> Active<R> {
+    fn steppable(&self) -> bool {
+        !self.rollout.is_done() && self.tx.capacity() > 1
+    }
 }
 
 enum Outcome {
     Cancelled,
     Deadline,
+    Idle(Duration),
     Failed(Status),
 }
 
-/// Sends the final status (if the client is still there) and counts the outcome.
-fn finish(metrics: &Metrics, id: u64, tx: &mpsc::Sender<ChunkResult>, outcome: Outcome) {
-    match outcome {
+/// Sends the final status (if the client is still there) and counts the outcome. A session's
+/// place is given back first, so a client that sees the status can open another at once.
+fn finish(
+    shared: &Shared,
+    id: u64,
+    session: bool,
+    tx: &mpsc::Sender<ChunkResult>,
+    outcome: Outcome,
+) {
+    let metrics = &*shared.metrics;
+    let what = if session { "session" } else { "rollout" };
+    let (status, counter) = match outcome {
         Outcome::Cancelled => {
-            metrics.count(&metrics.rollouts_cancelled);
-            info!(rollout = id, "rollout cancelled by the client");
+            info!(id, "{what} cancelled by the client");
+            let c = if session {
+                &metrics.sessions_cancelled
+            } else {
+                &metrics.rollouts_cancelled
+            };
+            (None, c)
         }
         Outcome::Deadline => {
-            metrics.count(&metrics.rollouts_deadline_exceeded);
-            info!(rollout = id, "rollout deadline exceeded");
-            let _ = tx.try_send(Err(Status::deadline_exceeded(
-                "the call's deadline passed before the rollout finished",
-            )));
+            info!(id, "{what} deadline exceeded");
+            let status = Status::deadline_exceeded(format!(
+                "the call's deadline passed before the {what} finished"
+            ));
+            let c = if session {
+                &metrics.sessions_timed_out
+            } else {
+                &metrics.rollouts_deadline_exceeded
+            };
+            (Some(status), c)
+        }
+        Outcome::Idle(limit) => {
+            info!(id, "session idle for longer than {limit:?}: closed");
+            let status = Status::deadline_exceeded(format!(
+                "no chunk came for {} s after the last reply (the server's session idle \
+                 timeout, ModelInfo.session_idle_timeout_s); the session is closed, open a new one",
+                limit.as_secs_f64()
+            ));
+            (Some(status), &metrics.sessions_timed_out)
         }
         Outcome::Failed(status) => {
-            if status.code() == tonic::Code::InvalidArgument {
-                metrics.count(&metrics.rollouts_invalid);
-            } else {
-                metrics.count(&metrics.rollouts_failed);
-            }
-            warn!(rollout = id, code = ?status.code(), message = status.message(), "rollout failed");
-            let _ = tx.try_send(Err(status));
+            warn!(id, code = ?status.code(), message = status.message(), "{what} failed");
+            let invalid = status.code() == tonic::Code::InvalidArgument;
+            let c = match (session, invalid) {
+                (false, true) => &metrics.rollouts_invalid,
+                (false, false) => &metrics.rollouts_failed,
+                (true, true) => &metrics.sessions_invalid,
+                (true, false) => &metrics.sessions_failed,
+            };
+            (Some(status), c)
         }
+    };
+    metrics.count(counter);
+    if session {
+        release_session(shared);
     }
+    if let Some(status) = status {
+        let _ = tx.try_send(Err(status));
+    }
+}
+
+fn shutting_down() -> Status {
+    Status::unavailable("the server is shutting down")
 }
 
 fn run<E: Engine>(mut engine: E, shared: &Shared) {
     let metrics = &*shared.metrics;
-    let max_batch = shared.config.max_batch;
+    let config = shared.config;
+    let max_batch = config.max_batch;
     let mut active: Vec<Active<E::Rollout>> = Vec::new();
+    let mut round: u64 = 0;
     loop {
+        round += 1;
+        let rollouts = active.iter().filter(|a| a.session.is_none()).count();
         // 1. Take what there is to do, sleeping while there is nothing.
-        let (jobs, encodes, phase) = {
+        let (jobs, sessions, inputs, encodes, phase) = {
             let mut q = shared.lock();
             loop {
-                let free = max_batch.saturating_sub(active.len());
+                let free = max_batch.saturating_sub(rollouts);
                 let work = !q.encodes.is_empty()
                     || (free > 0 && !q.pending.is_empty())
+                    || !q.sessions_pending.is_empty()
+                    || !q.inputs.is_empty()
                     || !active.is_empty();
                 let stop = matches!(q.phase, Phase::Cancelling)
-                    || (q.phase == Phase::Draining && q.pending.is_empty() && active.is_empty());
+                    || (q.phase == Phase::Draining
+                        && q.pending.is_empty()
+                        && q.sessions_pending.is_empty()
+                        && active.is_empty());
                 if work || stop {
                     break;
                 }
                 q = shared.wake.wait(q).unwrap_or_else(|p| p.into_inner());
             }
-            let free = max_batch.saturating_sub(active.len());
+            let free = max_batch.saturating_sub(rollouts);
             let n = free.min(q.pending.len());
             let jobs: Vec<Job> = q.pending.drain(..n).collect();
+            let sessions: Vec<SessionJob> = q.sessions_pending.drain(..).collect();
+            let inputs: Vec<SessionInput> = q.inputs.drain(..).collect();
             let encodes: Vec<_> = q.encodes.drain(..).collect();
-            (jobs, encodes, q.phase)
+            (jobs, sessions, inputs, encodes, q.phase)
         };
 
         if phase == Phase::Cancelling
             || (phase == Phase::Draining
                 && jobs.is_empty()
+                && sessions.is_empty()
                 && active.is_empty()
                 && encodes.is_empty())
         {
             let mut q = shared.lock();
             let pending: Vec<Job> = q.pending.drain(..).collect();
+            let late_sessions: Vec<SessionJob> = q.sessions_pending.drain(..).collect();
             let late_encodes: Vec<_> = q.encodes.drain(..).collect();
+            q.inputs.clear();
             q.phase = Phase::Stopped;
             q.active = 0;
+            q.sessions = 0;
             metrics.set_queue(0, 0);
+            metrics.set_sessions(0);
             drop(q);
-            let status = || Status::unavailable("the server is shutting down");
             for a in &active {
-                finish(metrics, a.id, &a.tx, Outcome::Failed(status()));
+                let status = shutting_down();
+                finish(
+                    shared,
+                    a.id,
+                    a.session.is_some(),
+                    &a.tx,
+                    Outcome::Failed(status),
+                );
             }
             for j in jobs.iter().chain(&pending) {
-                finish(metrics, j.id, &j.tx, Outcome::Failed(status()));
+                finish(shared, j.id, false, &j.tx, Outcome::Failed(shutting_down()));
+            }
+            for j in sessions.iter().chain(&late_sessions) {
+                finish(shared, j.id, true, &j.tx, Outcome::Failed(shutting_down()));
             }
             for (_, reply) in encodes.into_iter().chain(late_encodes) {
                 let _ = reply.send(Err(EngineError::Internal(
@@ -357,15 +543,15 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
             let _ = reply.send(r);
         }
 
-        // 3. Admit queued rollouts into the batch.
+        // 3. Admit queued rollouts into the batch, and open new sessions.
         for job in jobs {
             let queue_ms = job.received.elapsed().as_secs_f64() * 1e3;
             if job.tx.is_closed() {
-                finish(metrics, job.id, &job.tx, Outcome::Cancelled);
+                finish(shared, job.id, false, &job.tx, Outcome::Cancelled);
                 continue;
             }
             if job.deadline.is_some_and(|d| Instant::now() >= d) {
-                finish(metrics, job.id, &job.tx, Outcome::Deadline);
+                finish(shared, job.id, false, &job.tx, Outcome::Deadline);
                 continue;
             }
             match guarded("start", || engine.start(job.spec)) {
@@ -378,39 +564,179 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                         queue_ms,
                         deadline: job.deadline,
                         tx: job.tx,
+                        session: None,
+                        last_round: 0,
                         done: false,
                     });
                 }
-                Err(e) => finish(metrics, job.id, &job.tx, Outcome::Failed(engine_status(e))),
+                Err(e) => {
+                    let status = engine_status(e);
+                    finish(shared, job.id, false, &job.tx, Outcome::Failed(status));
+                }
+            }
+        }
+        for job in sessions {
+            let outcome = if job.tx.is_closed() {
+                Some(Outcome::Cancelled)
+            } else if phase != Phase::Running {
+                Some(Outcome::Failed(shutting_down()))
+            } else if job.deadline.is_some_and(|d| Instant::now() >= d) {
+                Some(Outcome::Deadline)
+            } else {
+                match guarded("open", || engine.open(job.spec)) {
+                    Ok(rollout) => {
+                        metrics.count(&metrics.sessions_opened);
+                        debug!(session = job.id, "session opened");
+                        active.push(Active {
+                            id: job.id,
+                            rollout,
+                            received: job.received,
+                            queue_ms: 0.0,
+                            deadline: job.deadline,
+                            tx: job.tx.clone(),
+                            session: Some(Session {
+                                idle_since: Some(Instant::now()),
+                                closing: false,
+                                requested: VecDeque::new(),
+                            }),
+                            last_round: 0,
+                            done: false,
+                        });
+                        None
+                    }
+                    Err(e) => Some(Outcome::Failed(prefixed(0, engine_status(e)))),
+                }
+            };
+            if let Some(outcome) = outcome {
+                finish(shared, job.id, true, &job.tx, outcome);
             }
         }
 
-        // 4. Drop rollouts nobody waits for any more.
-        let now = Instant::now();
-        for a in &mut active {
-            if a.tx.is_closed() {
-                finish(metrics, a.id, &a.tx, Outcome::Cancelled);
+        // 4. What the sessions' clients sent.
+        for input in inputs {
+            let id = match &input {
+                SessionInput::Chunk { id, .. }
+                | SessionInput::Close { id }
+                | SessionInput::Cancel { id }
+                | SessionInput::Fail { id, .. } => *id,
+            };
+            let Some(a) = active
+                .iter_mut()
+                .find(|a| a.id == id && a.session.is_some() && !a.done)
+            else {
+                continue;
+            };
+            let outcome = match input {
+                SessionInput::Chunk {
+                    index,
+                    chunk,
+                    received,
+                    ..
+                } => {
+                    if phase != Phase::Running {
+                        // Chunks given after the shutdown began are not generated.
+                        None
+                    } else if a.rollout.chunks_total() >= config.max_session_chunks {
+                        Some(Outcome::Failed(Status::resource_exhausted(format!(
+                            "message {index}: the session reached the server's limit of {} chunks \
+                             (ModelInfo.max_session_chunks); open a new session from its last frame",
+                            config.max_session_chunks
+                        ))))
+                    } else {
+                        match guarded("extend", || engine.extend(&mut a.rollout, chunk)) {
+                            Ok(()) => {
+                                if let Some(s) = a.session.as_mut() {
+                                    s.idle_since = None;
+                                    s.requested.push_back(received);
+                                }
+                                None
+                            }
+                            Err(e) => Some(Outcome::Failed(prefixed(index, engine_status(e)))),
+                        }
+                    }
+                }
+                SessionInput::Close { .. } => {
+                    if let Some(s) = a.session.as_mut() {
+                        s.closing = true;
+                    }
+                    None
+                }
+                SessionInput::Cancel { .. } => Some(Outcome::Cancelled),
+                SessionInput::Fail { status, .. } => Some(Outcome::Failed(status)),
+            };
+            if let Some(outcome) = outcome {
+                finish(shared, a.id, true, &a.tx, outcome);
                 a.done = true;
+            }
+        }
+
+        // 5. Drop rollouts and sessions nobody waits for any more, idle sessions, and sessions
+        // that have nothing left to do.
+        let now = Instant::now();
+        for a in active.iter_mut().filter(|a| !a.done) {
+            let session = a.session.is_some();
+            let outcome = if a.tx.is_closed() {
+                Some(Outcome::Cancelled)
             } else if a.deadline.is_some_and(|d| now >= d) {
-                finish(metrics, a.id, &a.tx, Outcome::Deadline);
+                Some(Outcome::Deadline)
+            } else if let Some(s) = &a.session
+                && a.rollout.is_done()
+            {
+                if s.closing {
+                    metrics.count(&metrics.sessions_completed);
+                    release_session(shared);
+                    debug!(
+                        session = a.id,
+                        chunks = a.rollout.chunks_total(),
+                        "session completed"
+                    );
+                    a.done = true;
+                    None
+                } else if phase != Phase::Running {
+                    Some(Outcome::Failed(Status::unavailable(format!(
+                        "the server is shutting down; the session ended after {} chunks",
+                        a.rollout.chunks_done()
+                    ))))
+                } else if s
+                    .idle_since
+                    .is_some_and(|t| now.duration_since(t) >= config.session_idle)
+                {
+                    Some(Outcome::Idle(config.session_idle))
+                } else {
+                    None
+                }
+            } else {
+                None
+            };
+            if let Some(outcome) = outcome {
+                finish(shared, a.id, session, &a.tx, outcome);
                 a.done = true;
             }
         }
         active.retain(|a| !a.done);
-        publish(shared, active.len());
+        publish(shared, &active);
 
-        // 5. Step every rollout whose client has room for another chunk (one place stays free
-        // for the final status).
+        // 6. Step the candidates that waited longest, up to the batch size: every rollout or
+        // session with a chunk to make whose client has room for it (one place stays free for
+        // the final status).
         let mut batch: Vec<&mut Active<E::Rollout>> =
-            active.iter_mut().filter(|a| a.tx.capacity() > 1).collect();
+            active.iter_mut().filter(|a| a.steppable()).collect();
         if batch.is_empty() {
             if !active.is_empty() {
-                // Every client is behind: wait a little for them (or for new work).
+                // Every client is behind, or every session waits for its next chunk: wait a
+                // little (inputs and new work wake us at once; the timeout notices clients that
+                // went away and idle sessions).
+                let slow_reader = active
+                    .iter()
+                    .any(|a| !a.rollout.is_done() && a.tx.capacity() <= 1);
+                let wait = if slow_reader { 5 } else { 25 };
                 let q = shared.lock();
-                let _ = shared.wake.wait_timeout(q, Duration::from_millis(5));
+                let _ = shared.wake.wait_timeout(q, Duration::from_millis(wait));
             }
             continue;
         }
+        batch.sort_by_key(|a| a.last_round);
+        batch.truncate(max_batch);
         let n = batch.len();
         let t = Instant::now();
         let result = {
@@ -423,17 +749,30 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
             Ok(frames) if frames.len() == n => {
                 metrics.step(compute_ms, n, frames.iter().map(Vec::len).sum());
                 for (a, frames) in batch.iter_mut().zip(frames) {
+                    a.last_round = round;
+                    let (requested, queue_ms) = match a.session.as_mut() {
+                        Some(s) => {
+                            let r = s.requested.pop_front().unwrap_or(t);
+                            (r, t.saturating_duration_since(r).as_secs_f64() * 1e3)
+                        }
+                        None => (a.received, a.queue_ms),
+                    };
                     let chunk = ChunkOut {
                         index: a.rollout.chunks_done().saturating_sub(1),
                         chunks_total: a.rollout.chunks_total(),
                         frames,
-                        queue_ms: a.queue_ms,
+                        queue_ms,
                         compute_ms,
                         batch_size: n,
+                        requested,
                     };
                     if a.tx.try_send(Ok(chunk)).is_err() {
-                        finish(metrics, a.id, &a.tx, Outcome::Cancelled);
+                        finish(shared, a.id, a.session.is_some(), &a.tx, Outcome::Cancelled);
                         a.done = true;
+                    } else if let Some(s) = a.session.as_mut() {
+                        if a.rollout.is_done() {
+                            s.idle_since = Some(Instant::now());
+                        }
                     } else if a.rollout.is_done() {
                         metrics.count(&metrics.rollouts_completed);
                         debug!(
@@ -452,33 +791,63 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                     frames.len()
                 ));
                 for a in &mut batch {
-                    finish(metrics, a.id, &a.tx, Outcome::Failed(status.clone()));
+                    let session = a.session.is_some();
+                    finish(
+                        shared,
+                        a.id,
+                        session,
+                        &a.tx,
+                        Outcome::Failed(status.clone()),
+                    );
                     a.done = true;
                 }
             }
             Err(e) => {
                 let status = engine_status(e);
                 for a in &mut batch {
-                    finish(metrics, a.id, &a.tx, Outcome::Failed(status.clone()));
+                    let session = a.session.is_some();
+                    finish(
+                        shared,
+                        a.id,
+                        session,
+                        &a.tx,
+                        Outcome::Failed(status.clone()),
+                    );
                     a.done = true;
                 }
             }
         }
         active.retain(|a| !a.done);
-        publish(shared, active.len());
+        publish(shared, &active);
     }
 }
 
-fn publish(shared: &Shared, active: usize) {
+/// An engine error of a session's message `index`, naming the message.
+fn prefixed(index: usize, status: Status) -> Status {
+    Status::new(
+        status.code(),
+        format!("message {index}: {}", status.message()),
+    )
+}
+
+/// Gives back the place of a session that ended.
+fn release_session(shared: &Shared) {
     let mut q = shared.lock();
-    q.active = active;
-    shared.metrics.set_queue(q.pending.len(), active);
+    q.sessions = q.sessions.saturating_sub(1);
+    shared.metrics.set_sessions(q.sessions);
+}
+
+fn publish<R>(shared: &Shared, active: &[Active<R>]) {
+    let rollouts = active.iter().filter(|a| a.session.is_none()).count();
+    let mut q = shared.lock();
+    q.active = rollouts;
+    shared.metrics.set_queue(q.pending.len(), rollouts);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fake::{FakeEngine, fake_spec};
+    use crate::fake::{FakeEngine, fake_chunk, fake_session, fake_spec};
 
     fn job(id: u64, chunks: usize, seed: u64, buffer: usize) -> (Job, mpsc::Receiver<ChunkResult>) {
         let (tx, rx) = stream_channel(buffer);
@@ -499,6 +868,7 @@ mod tests {
             max_batch,
             max_queue,
             stream_buffer: 64,
+            ..SchedulerConfig::default()
         }
     }
 
@@ -689,5 +1059,224 @@ mod tests {
             assert_eq!(got.len(), 2);
             assert!(got.iter().all(Result::is_ok));
         }
+    }
+
+    fn session(id: u64, seed: u64) -> (SessionJob, mpsc::Receiver<ChunkResult>) {
+        let (tx, rx) = stream_channel(4);
+        (
+            SessionJob {
+                id,
+                spec: fake_session(seed),
+                received: Instant::now(),
+                deadline: None,
+                tx,
+            },
+            rx,
+        )
+    }
+
+    fn chunk(id: u64, index: usize) -> SessionInput {
+        SessionInput::Chunk {
+            id,
+            index,
+            chunk: fake_chunk(),
+            received: Instant::now(),
+        }
+    }
+
+    fn session_config(max_sessions: usize, idle_ms: u64) -> SchedulerConfig {
+        SchedulerConfig {
+            max_batch: 4,
+            max_queue: 4,
+            stream_buffer: 4,
+            max_sessions,
+            max_session_chunks: 5,
+            session_idle: Duration::from_millis(idle_ms),
+        }
+    }
+
+    #[test]
+    fn a_session_answers_each_chunk_in_order_and_ends_ok_when_closed() {
+        let metrics = Arc::new(Metrics::new());
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(2)),
+            session_config(2, 10_000),
+            metrics.clone(),
+        )
+        .unwrap();
+        let (job, mut rx) = session(7, 70);
+        s.open_session(job).unwrap();
+        for k in 0..3 {
+            // Nothing comes before the chunk is given.
+            std::thread::sleep(Duration::from_millis(10));
+            assert!(rx.try_recv().is_err(), "chunk {k} came unasked");
+            s.session_input(chunk(7, k + 1));
+            let c = rx.blocking_recv().unwrap().unwrap();
+            assert_eq!(c.index, k);
+            assert_eq!(c.frames, crate::fake::expected_frames(70, k));
+        }
+        s.session_input(SessionInput::Close { id: 7 });
+        assert!(
+            rx.blocking_recv().is_none(),
+            "a closed session ends without a status"
+        );
+        let get = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(get(&metrics.sessions_opened), 1);
+        assert_eq!(get(&metrics.sessions_completed), 1);
+        s.begin_shutdown();
+        s.join();
+    }
+
+    #[test]
+    fn pipelined_chunks_are_all_generated_before_the_close() {
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(1)),
+            session_config(2, 10_000),
+            Arc::new(Metrics::new()),
+        )
+        .unwrap();
+        let (job, rx) = session(1, 5);
+        s.open_session(job).unwrap();
+        for k in 0..4 {
+            s.session_input(chunk(1, k + 1));
+        }
+        s.session_input(SessionInput::Close { id: 1 });
+        let got = collect(rx);
+        assert_eq!(got.len(), 4);
+        for (k, c) in got.iter().enumerate() {
+            assert_eq!(c.as_ref().unwrap().index, k);
+        }
+        s.begin_shutdown();
+        s.join();
+    }
+
+    #[test]
+    fn the_session_cap_refuses_and_an_idle_session_is_closed_and_frees_its_place() {
+        let metrics = Arc::new(Metrics::new());
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(1)),
+            session_config(1, 60),
+            metrics.clone(),
+        )
+        .unwrap();
+        let (a, ra) = session(1, 1);
+        s.open_session(a).unwrap();
+        let (b, _rb) = session(2, 2);
+        assert_eq!(s.open_session(b).err(), Some(SubmitError::SessionsFull(1)));
+        // Session 1 gets one chunk, then goes quiet.
+        s.session_input(chunk(1, 1));
+        let got = collect(ra);
+        assert_eq!(got.len(), 2, "{got:?}");
+        assert!(got[0].is_ok());
+        let e = got[1].as_ref().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert!(e.message().contains("idle"), "{}", e.message());
+        // Its place is free again.
+        let t = Instant::now();
+        loop {
+            let (c, _rc) = session(3, 3);
+            if s.open_session(c).is_ok() {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(5),
+                "the place never came back"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let get = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(get(&metrics.sessions_timed_out), 1);
+        s.cancel_all();
+        s.join();
+    }
+
+    #[test]
+    fn a_bad_message_ends_only_its_session_and_the_chunk_limit_holds() {
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(1)),
+            session_config(4, 10_000),
+            Arc::new(Metrics::new()),
+        )
+        .unwrap();
+        let (a, ra) = session(1, 1);
+        let (b, mut rb) = session(2, 2);
+        s.open_session(a).unwrap();
+        s.open_session(b).unwrap();
+        // An engine-side refusal names the message.
+        s.session_input(SessionInput::Chunk {
+            id: 1,
+            index: 1,
+            chunk: ChunkSpec {
+                state: None,
+                actions: vec![0.0; 2],
+            },
+            received: Instant::now(),
+        });
+        let got = collect(ra);
+        let e = got[0].as_ref().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("message 1: "), "{}", e.message());
+        // The other session goes on, up to its 5-chunk limit.
+        for k in 0..5 {
+            s.session_input(chunk(2, k + 1));
+            assert_eq!(rb.blocking_recv().unwrap().unwrap().index, k);
+        }
+        s.session_input(chunk(2, 6));
+        let e = rb.blocking_recv().unwrap().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("limit of 5 chunks"), "{}", e.message());
+        s.begin_shutdown();
+        s.join();
+    }
+
+    #[test]
+    fn sessions_and_rollouts_share_batches() {
+        let engine = FakeEngine::new(Duration::from_millis(10));
+        let batches = engine.batches.clone();
+        let s =
+            Scheduler::start(engine, session_config(4, 10_000), Arc::new(Metrics::new())).unwrap();
+        let (r, rr) = job(9, 6, 9, 64);
+        s.submit(r).unwrap();
+        let (a, ra) = session(1, 1);
+        s.open_session(a).unwrap();
+        for k in 0..4 {
+            s.session_input(chunk(1, k + 1));
+        }
+        s.session_input(SessionInput::Close { id: 1 });
+        assert_eq!(collect(ra).len(), 4);
+        assert_eq!(collect(rr).len(), 6);
+        let batches = batches.lock().unwrap().clone();
+        assert!(batches.contains(&2), "never batched together: {batches:?}");
+        s.begin_shutdown();
+        s.join();
+    }
+
+    #[test]
+    fn shutdown_generates_the_chunks_given_then_ends_sessions_unavailable() {
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(5)),
+            session_config(2, 10_000),
+            Arc::new(Metrics::new()),
+        )
+        .unwrap();
+        let (a, mut ra) = session(1, 1);
+        s.open_session(a).unwrap();
+        for k in 0..3 {
+            s.session_input(chunk(1, k + 1));
+        }
+        // The engine took at least the first chunk before the drain starts.
+        assert!(ra.blocking_recv().unwrap().is_ok());
+        s.begin_shutdown();
+        let (b, _rb) = session(2, 2);
+        assert_eq!(s.open_session(b).err(), Some(SubmitError::ShuttingDown));
+        s.join();
+        let got = collect(ra);
+        let (ok, err): (Vec<_>, Vec<_>) = got.iter().partition(|r| r.is_ok());
+        assert!(ok.len() <= 2, "{got:?}");
+        assert_eq!(err.len(), 1);
+        assert_eq!(
+            err[0].as_ref().unwrap_err().code(),
+            tonic::Code::Unavailable
+        );
     }
 }

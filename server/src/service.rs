@@ -7,10 +7,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, oneshot};
 use tokio_stream::Stream;
 use tonic::metadata::MetadataMap;
-use tonic::{Request, Response, Status};
+use tonic::{Request, Response, Status, Streaming};
 use tracing::{debug, warn};
 use wmunit_proto::v1 as pb;
 use wmunit_proto::v1::world_model_server::WorldModel;
@@ -18,7 +18,9 @@ use wmunit_proto::v1::world_model_server::WorldModel;
 use crate::convert::{self, Limits};
 use crate::engine::EngineInfo;
 use crate::metrics::Metrics;
-use crate::scheduler::{ChunkResult, Job, Scheduler, stream_channel};
+use crate::scheduler::{
+    ChunkResult, Job, Scheduler, SessionInput, SessionJob, SubmitError, stream_channel,
+};
 
 pub struct WorldModelService {
     pub(crate) info: Arc<EngineInfo>,
@@ -123,9 +125,211 @@ impl Stream for RolloutStream {
     }
 }
 
+/// The reply stream of one Interact session: encodes each chunk as it comes. It ends with OK only
+/// after the client closed its request stream and the scheduler sent every chunk (the scheduler
+/// then drops its end); any other early end is an error. Dropping it (the call ended) stops the
+/// session's reader task.
+pub struct SessionStream {
+    rx: mpsc::Receiver<ChunkResult>,
+    encoding: pb::FrameEncoding,
+    metrics: Arc<Metrics>,
+    input_closed: Arc<std::sync::atomic::AtomicBool>,
+    finished: bool,
+    _stop_reader: oneshot::Sender<()>,
+}
+
+impl Stream for SessionStream {
+    type Item = Result<pb::InteractResponse, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        if self.finished {
+            return Poll::Ready(None);
+        }
+        match self.rx.poll_recv(cx) {
+            Poll::Pending => Poll::Pending,
+            Poll::Ready(Some(Ok(chunk))) => {
+                let t = Instant::now();
+                let frames = match convert::encode_frames(&chunk.frames, self.encoding) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        self.finished = true;
+                        return Poll::Ready(Some(Err(Status::internal(e))));
+                    }
+                };
+                let encode_ms = t.elapsed().as_secs_f64() * 1e3;
+                let since_request_ms = chunk.requested.elapsed().as_secs_f64() * 1e3;
+                self.metrics.session_chunk(since_request_ms);
+                let (width, height) = chunk.frames.first().map_or((0, 0), |f| f.dimensions());
+                Poll::Ready(Some(Ok(pb::InteractResponse {
+                    index: u32::try_from(chunk.index).unwrap_or(u32::MAX),
+                    frames,
+                    encoding: self.encoding as i32,
+                    height,
+                    width,
+                    timing: Some(pb::ChunkTiming {
+                        since_request_ms,
+                        queue_ms: chunk.queue_ms,
+                        compute_ms: chunk.compute_ms,
+                        encode_ms,
+                        batch_size: u32::try_from(chunk.batch_size).unwrap_or(u32::MAX),
+                    }),
+                })))
+            }
+            Poll::Ready(Some(Err(status))) => {
+                self.finished = true;
+                Poll::Ready(Some(Err(status)))
+            }
+            Poll::Ready(None) => {
+                self.finished = true;
+                if self.input_closed.load(Ordering::Acquire) {
+                    Poll::Ready(None)
+                } else {
+                    Poll::Ready(Some(Err(Status::internal(
+                        "the session ended before the client closed it",
+                    ))))
+                }
+            }
+        }
+    }
+}
+
+/// Reads a session's messages after the opening one and hands each, validated, to the scheduler,
+/// until the client closes its stream, a message is bad, or the call ends (`stop`).
+async fn read_session(
+    mut inbound: Streaming<pb::InteractRequest>,
+    id: u64,
+    embodiment: String,
+    info: Arc<EngineInfo>,
+    scheduler: Scheduler,
+    input_closed: Arc<std::sync::atomic::AtomicBool>,
+    mut stop: oneshot::Receiver<()>,
+) {
+    let mut index = 1usize;
+    loop {
+        let message = tokio::select! {
+            m = inbound.message() => m,
+            _ = &mut stop => return,
+        };
+        let input = match message {
+            Ok(Some(pb::InteractRequest {
+                message: Some(pb::interact_request::Message::Chunk(chunk)),
+            })) => match convert::chunk_spec(&chunk, &info, &embodiment) {
+                Ok(chunk) => SessionInput::Chunk {
+                    id,
+                    index,
+                    chunk,
+                    received: Instant::now(),
+                },
+                Err(e) => SessionInput::Fail {
+                    id,
+                    status: Status::invalid_argument(format!("message {index}: {e}")),
+                },
+            },
+            Ok(Some(pb::InteractRequest {
+                message: Some(pb::interact_request::Message::Open(_)),
+            })) => SessionInput::Fail {
+                id,
+                status: Status::invalid_argument(format!(
+                    "message {index}: expected `chunk` (an ActionChunk): `open` only comes first"
+                )),
+            },
+            Ok(Some(pb::InteractRequest { message: None })) => SessionInput::Fail {
+                id,
+                status: Status::invalid_argument(format!(
+                    "message {index}: expected `chunk` (an ActionChunk), got an empty message"
+                )),
+            },
+            Ok(None) => {
+                input_closed.store(true, Ordering::Release);
+                SessionInput::Close { id }
+            }
+            Err(status) => {
+                debug!(session = id, %status, "the session's request stream broke");
+                SessionInput::Cancel { id }
+            }
+        };
+        let last = !matches!(input, SessionInput::Chunk { .. });
+        scheduler.session_input(input);
+        if last {
+            return;
+        }
+        index += 1;
+    }
+}
+
 #[tonic::async_trait]
 impl WorldModel for WorldModelService {
     type RolloutStream = RolloutStream;
+    type InteractStream = SessionStream;
+
+    async fn interact(
+        &self,
+        request: Request<Streaming<pb::InteractRequest>>,
+    ) -> Result<Response<SessionStream>, Status> {
+        let received = Instant::now();
+        let deadline = grpc_deadline(request.metadata(), received);
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let mut inbound = request.into_inner();
+        let invalid = |e: String| {
+            self.metrics.count(&self.metrics.sessions_invalid);
+            warn!(session = id, "invalid session opening: {e}");
+            Status::invalid_argument(e)
+        };
+        let open = match inbound.message().await? {
+            Some(pb::InteractRequest {
+                message: Some(pb::interact_request::Message::Open(open)),
+            }) => open,
+            Some(_) => {
+                return Err(invalid(
+                    "message 0: expected `open` (a SessionOpen) as the session's first message"
+                        .into(),
+                ));
+            }
+            None => {
+                return Err(invalid(
+                    "message 0: expected `open` (a SessionOpen), got the end of the stream".into(),
+                ));
+            }
+        };
+        let (spec, encoding) = convert::session_spec(&open, &self.info, &self.limits)
+            .map_err(|e| invalid(format!("message 0: {e}")))?;
+        let embodiment = spec.embodiment.clone();
+        let (tx, rx) = stream_channel(self.stream_buffer);
+        let job = SessionJob {
+            id,
+            spec,
+            received,
+            deadline,
+            tx,
+        };
+        if let Err(e) = self.scheduler.open_session(job) {
+            if matches!(e, SubmitError::SessionsFull(_) | SubmitError::ShuttingDown) {
+                self.metrics.count(&self.metrics.sessions_refused);
+            }
+            warn!(session = id, "session refused: {e}");
+            return Err(e.into());
+        }
+        debug!(session = id, embodiment = %embodiment, "session accepted");
+        let input_closed = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (stop_reader, stop) = oneshot::channel();
+        tokio::spawn(read_session(
+            inbound,
+            id,
+            embodiment,
+            self.info.clone(),
+            self.scheduler.clone(),
+            input_closed.clone(),
+            stop,
+        ));
+        Ok(Response::new(SessionStream {
+            rx,
+            encoding,
+            metrics: self.metrics.clone(),
+            input_closed,
+            finished: false,
+            _stop_reader: stop_reader,
+        }))
+    }
 
     async fn rollout(
         &self,

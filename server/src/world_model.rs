@@ -4,8 +4,8 @@ use wmunit_model::wm::{self, WmError, WorldModel};
 use wmunit_video::Frame;
 
 use crate::engine::{
-    CondMode, EmbodimentInfo, EncodeSpec, Encoding, Engine, EngineError, EngineInfo, RolloutSpec,
-    RolloutState,
+    ChunkSpec, CondMode, EmbodimentInfo, EncodeSpec, Encoding, Engine, EngineError, EngineInfo,
+    RolloutSpec, RolloutState, SessionSpec,
 };
 
 fn engine_error(e: WmError) -> EngineError {
@@ -86,6 +86,26 @@ impl Engine for WorldModel {
             },
         )
         .map_err(engine_error)
+    }
+
+    fn open(&mut self, spec: SessionSpec) -> Result<wm::Rollout, EngineError> {
+        WorldModel::open(
+            self,
+            wm::SessionSpec {
+                observation: spec.observation,
+                embodiment: spec.embodiment,
+                state: spec.state,
+                steps: spec.steps,
+                guidance: spec.guidance,
+                seed: spec.seed,
+            },
+        )
+        .map_err(engine_error)
+    }
+
+    fn extend(&mut self, rollout: &mut wm::Rollout, chunk: ChunkSpec) -> Result<(), EngineError> {
+        WorldModel::extend(self, rollout, chunk.state.as_deref(), &chunk.actions)
+            .map_err(engine_error)
     }
 
     fn step(&mut self, batch: &mut [&mut wm::Rollout]) -> Result<Vec<Vec<Frame>>, EngineError> {

@@ -160,3 +160,82 @@ pub async fn collect(
     }
     Ok(out)
 }
+
+/// The Interact messages equivalent to a rollout request: the opening (observation, embodiment,
+/// state, steps, guidance, seed, encoding), then one ActionChunk per chunk of its actions.
+pub fn session_messages(req: &pb::RolloutRequest) -> Vec<pb::InteractRequest> {
+    let embodiment = req.embodiment.clone().map(|e| match e {
+        pb::rollout_request::Embodiment::EmbodimentName(n) => {
+            pb::session_open::Embodiment::EmbodimentName(n)
+        }
+        pb::rollout_request::Embodiment::EmbodimentId(i) => {
+            pb::session_open::Embodiment::EmbodimentId(i)
+        }
+    });
+    let open = pb::SessionOpen {
+        observation: req.observation.clone(),
+        embodiment,
+        state: req.state.clone(),
+        steps: req.steps,
+        guidance: req.guidance,
+        seed: req.seed,
+        cond_mode: req.cond_mode,
+        frame_encoding: req.frame_encoding,
+    };
+    let actions = req.actions.as_ref().unwrap();
+    let (h, a) = (actions.shape[1], actions.shape[2]);
+    let per = (h * a) as usize;
+    let mut out = vec![pb::InteractRequest {
+        message: Some(pb::interact_request::Message::Open(open)),
+    }];
+    out.extend(actions.data.chunks_exact(per).map(|c| pb::InteractRequest {
+        message: Some(pb::interact_request::Message::Chunk(pb::ActionChunk {
+            actions: Some(pb::FloatTensor {
+                shape: vec![h, a],
+                data: c.to_vec(),
+            }),
+            state: vec![],
+        })),
+    }));
+    out
+}
+
+/// A client's side of one Interact session: messages go in one at a time, replies come back.
+pub struct Session {
+    pub tx: Option<tokio::sync::mpsc::Sender<pb::InteractRequest>>,
+    pub replies: tonic::Streaming<pb::InteractResponse>,
+}
+
+impl Session {
+    /// Opens a session with `open` (message 0).
+    pub async fn open(
+        client: &mut WorldModelClient<Channel>,
+        open: pb::InteractRequest,
+    ) -> Result<Session, tonic::Status> {
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        tx.send(open).await.unwrap();
+        let replies = client
+            .interact(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        Ok(Session {
+            tx: Some(tx),
+            replies,
+        })
+    }
+
+    pub async fn send(&self, m: pb::InteractRequest) {
+        // A send fails only once the call ended; the reply stream then says why.
+        let _ = self.tx.as_ref().unwrap().send(m).await;
+    }
+
+    /// The next reply, or the status that ended the session (`Ok(None)`: ended with OK).
+    pub async fn next(&mut self) -> Result<Option<pb::InteractResponse>, tonic::Status> {
+        self.replies.message().await
+    }
+
+    /// Closes the request stream (the session ends after the chunks given).
+    pub fn close(&mut self) {
+        self.tx = None;
+    }
+}

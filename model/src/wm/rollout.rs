@@ -51,6 +51,13 @@ pub struct Rollout {
     latent: Vec<f32>,
     /// Per chunk: unified actions `[horizon, UNIFIED_DIM]` and state `[UNIFIED_DIM]`.
     chunks: Vec<(Vec<f32>, Vec<f32>)>,
+    /// The normaliser's embodiment name, for chunks appended later.
+    embodiment: String,
+    /// Whether a chunk's state is the previous chunk's last action when not given.
+    actions_are_states: bool,
+    /// The raw state at the observation, and the raw last action of the last chunk appended.
+    first_state: Vec<f32>,
+    last_action: Vec<f32>,
     embodiment_id: u32,
     sampler: SamplerConfig,
     guidance: f64,
@@ -73,17 +80,27 @@ impl Rollout {
     }
 }
 
+/// An interactive session's opening: a rollout whose action chunks arrive one at a time
+/// ([`WorldModel::extend`]), in the embodiment's raw units.
+#[derive(Debug, Clone)]
+pub struct SessionSpec {
+    /// As [`RolloutSpec::observation`].
+    pub observation: Frame,
+    /// Embodiment name or numeric id.
+    pub embodiment: String,
+    /// `[state_dim]`: the state at the observation.
+    pub state: Vec<f32>,
+    pub steps: Option<usize>,
+    pub guidance: Option<f32>,
+    pub seed: u64,
+}
+
 impl WorldModel {
-    /// Validates a request and encodes its observation; no chunk is generated yet.
+    /// Validates a request and encodes its observation; no chunk is generated yet. The same as
+    /// [`WorldModel::open`] followed by one [`WorldModel::extend`] per chunk, so a session fed
+    /// the same chunks yields the same frames.
     pub fn start(&self, spec: RolloutSpec) -> Result<Rollout, WmError> {
         let info = self.info();
-        let (w, h) = spec.observation.dimensions();
-        if (w as usize, h as usize) != (info.width, info.height) {
-            return Err(WmError::invalid(
-                "observation",
-                format!("a {}x{} RGB image, got {w}x{h}", info.width, info.height),
-            ));
-        }
         if spec.chunks == 0 || spec.chunks > info.max_chunks {
             return Err(WmError::invalid(
                 "chunks",
@@ -91,11 +108,7 @@ impl WorldModel {
             ));
         }
         let norm = self.normalizer(&spec.embodiment)?;
-        let e = info
-            .embodiments
-            .iter()
-            .find(|e| e.id == norm.embodiment_id)
-            .ok_or_else(|| WmError::Internal(format!("no info for {}", norm.embodiment)))?;
+        let e = self.embodiment_info(norm.embodiment_id, &norm.embodiment)?;
         let (hz, k) = (info.horizon, spec.chunks);
         if spec.actions.len() != k * hz * e.action_dim {
             return Err(WmError::invalid(
@@ -109,22 +122,64 @@ impl WorldModel {
                 ),
             ));
         }
-        let states_given = if spec.state.len() == e.state_dim {
-            1
-        } else if spec.state.len() == k * e.state_dim {
-            k
+        let (s, a) = (e.state_dim, e.action_dim);
+        let per_chunk_states = if spec.state.len() == s {
+            false
+        } else if spec.state.len() == k * s {
+            true
         } else {
             return Err(WmError::invalid(
                 "state",
                 format!(
-                    "{} values (or {k} × {} for per-chunk states) for {}, got {}",
-                    e.state_dim,
-                    e.state_dim,
+                    "{s} values (or {k} × {s} for per-chunk states) for {}, got {}",
                     e.name,
                     spec.state.len()
                 ),
             ));
         };
+        let mut rollout = self.open(SessionSpec {
+            observation: spec.observation,
+            embodiment: spec.embodiment,
+            state: spec.state[..s].to_vec(),
+            steps: spec.steps,
+            guidance: spec.guidance,
+            seed: spec.seed,
+        })?;
+        for c in 0..k {
+            let state = per_chunk_states.then(|| &spec.state[c * s..(c + 1) * s]);
+            self.extend(
+                &mut rollout,
+                state,
+                &spec.actions[c * hz * a..(c + 1) * hz * a],
+            )?;
+        }
+        Ok(rollout)
+    }
+
+    /// Opens an interactive session: validates it and encodes its observation. It has no chunk
+    /// until [`WorldModel::extend`] gives it one.
+    pub fn open(&self, spec: SessionSpec) -> Result<Rollout, WmError> {
+        let info = self.info();
+        let (w, h) = spec.observation.dimensions();
+        if (w as usize, h as usize) != (info.width, info.height) {
+            return Err(WmError::invalid(
+                "observation",
+                format!("a {}x{} RGB image, got {w}x{h}", info.width, info.height),
+            ));
+        }
+        let norm = self.normalizer(&spec.embodiment)?;
+        let e = self.embodiment_info(norm.embodiment_id, &norm.embodiment)?;
+        if spec.state.len() != e.state_dim {
+            return Err(WmError::invalid(
+                "state",
+                format!(
+                    "{} values for {}, got {}",
+                    e.state_dim,
+                    e.name,
+                    spec.state.len()
+                ),
+            ));
+        }
         let steps = spec.steps.unwrap_or(self.config.sampler.steps);
         if steps == 0 || steps > MAX_STEPS {
             return Err(WmError::invalid(
@@ -139,24 +194,17 @@ impl WorldModel {
                 format!("a finite weight in 0..={MAX_GUIDANCE}, got {guidance}"),
             ));
         }
+        // Checks the state's values now rather than at the first chunk.
+        self.unify(norm, &spec.state, &vec![0.0; info.horizon * e.action_dim])?;
         let actions_are_states = e.state_names == e.action_names && e.state_dim == e.action_dim;
-        let mut chunks = Vec::with_capacity(k);
-        for c in 0..k {
-            let (s, a) = (e.state_dim, e.action_dim);
-            let state = match (states_given, c) {
-                (1, 0) => &spec.state[..],
-                (1, _) if actions_are_states => &spec.actions[(c * hz - 1) * a..c * hz * a],
-                (1, _) => &spec.state[..],
-                _ => &spec.state[c * s..(c + 1) * s],
-            };
-            let actions = &spec.actions[c * hz * a..(c + 1) * hz * a];
-            let (state, actions) = self.unify(norm, state, actions)?;
-            chunks.push((actions, state));
-        }
         let latent = self.encode_latents(&[&spec.observation])?.remove(0);
         Ok(Rollout {
             latent,
-            chunks,
+            chunks: Vec::new(),
+            embodiment: norm.embodiment.clone(),
+            actions_are_states,
+            first_state: spec.state,
+            last_action: Vec::new(),
             embodiment_id: norm.embodiment_id,
             sampler: SamplerConfig {
                 steps,
@@ -166,6 +214,55 @@ impl WorldModel {
             rng: Rng::derive(spec.seed, "rollout-noise", 0),
             done: 0,
         })
+    }
+
+    /// Appends the next action chunk (`[horizon, action_dim]`, raw) to a rollout. Its state is
+    /// `state` when given; otherwise the previous chunk's last action where the embodiment's
+    /// actions are its next states (both tabletop bodies), else the opening state.
+    pub fn extend(
+        &self,
+        rollout: &mut Rollout,
+        state: Option<&[f32]>,
+        actions: &[f32],
+    ) -> Result<(), WmError> {
+        let norm = self.normalizer(&rollout.embodiment)?;
+        let e = self.embodiment_info(norm.embodiment_id, &norm.embodiment)?;
+        let hz = self.info().horizon;
+        if actions.len() != hz * e.action_dim {
+            return Err(WmError::invalid(
+                "actions",
+                format!(
+                    "{hz} actions × {} values = {} values for {}, got {}",
+                    e.action_dim,
+                    hz * e.action_dim,
+                    e.name,
+                    actions.len()
+                ),
+            ));
+        }
+        let state = match state {
+            Some(s) => s,
+            None if rollout.actions_are_states && !rollout.last_action.is_empty() => {
+                &rollout.last_action
+            }
+            None => &rollout.first_state,
+        };
+        let (state, unified) = self.unify(norm, state, actions)?;
+        rollout.chunks.push((unified, state));
+        rollout.last_action = actions[(hz - 1) * e.action_dim..].to_vec();
+        Ok(())
+    }
+
+    fn embodiment_info(
+        &self,
+        id: u32,
+        name: &str,
+    ) -> Result<&super::pipeline::EmbodimentInfo, WmError> {
+        self.info()
+            .embodiments
+            .iter()
+            .find(|e| e.id == id)
+            .ok_or_else(|| WmError::Internal(format!("no info for {name}")))
     }
 
     /// Frames → one latent `[C·h·w]` per frame.
