@@ -5,7 +5,7 @@
 
 use burn::tensor::Device;
 use wmunit_model::wm::tiny::{tiny_config, tiny_model, tiny_model_with, write_tiny_checkpoint};
-use wmunit_model::wm::{CondMode, RolloutSpec, WmError, WorldModel};
+use wmunit_model::wm::{CondMode, RolloutSpec, SessionSpec, WmError, WorldModel};
 use wmunit_video::Frame;
 
 fn observation(seed: u8) -> Frame {
@@ -278,6 +278,58 @@ fn one_state_is_carried_forward_through_the_actions() {
     let got = with(one.state.clone());
     assert_eq!(got, with(derived));
     assert_ne!(got, with(reused), "the derived states must matter");
+}
+
+#[test]
+fn a_session_fed_chunk_by_chunk_equals_the_rollout() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Unit, &device).unwrap();
+    let info = wm.info().clone();
+    let one = spec(&wm, "tabletop_humanoid", 3, 9);
+    let per = info.horizon
+        * info
+            .embodiments
+            .iter()
+            .find(|e| e.name == one.embodiment)
+            .unwrap()
+            .action_dim;
+    let want = wm.rollout(vec![one.clone()], |_, _, _| {}).unwrap().remove(0);
+    let mut session = wm
+        .open(SessionSpec {
+            observation: one.observation.clone(),
+            embodiment: one.embodiment.clone(),
+            state: one.state.clone(),
+            steps: one.steps,
+            guidance: one.guidance,
+            seed: one.seed,
+        })
+        .unwrap();
+    assert_eq!((session.chunks_total(), session.is_done()), (0, true));
+    let mut got = Vec::new();
+    // Chunk k is given only after chunk k − 1 was generated, as a policy does.
+    for actions in one.actions.chunks_exact(per) {
+        wm.extend(&mut session, None, actions).unwrap();
+        got.extend(wm.step(&mut [&mut session]).unwrap().remove(0));
+    }
+    assert_eq!(got, want);
+    // A wrong chunk is refused with the field named, and the session is unchanged.
+    let e = wm.extend(&mut session, None, &one.actions[..per - 1]).unwrap_err();
+    assert_eq!(field(e), "actions");
+    let e = wm
+        .extend(&mut session, Some(&[f32::NAN; 1]), &one.actions[..per])
+        .unwrap_err();
+    assert_eq!(field(e), "state");
+    assert_eq!(session.chunks_total(), 3);
+    let mut bad = SessionSpec {
+        observation: one.observation.clone(),
+        embodiment: one.embodiment.clone(),
+        state: one.state.clone(),
+        steps: None,
+        guidance: None,
+        seed: 0,
+    };
+    bad.state.push(0.0);
+    assert_eq!(field(wm.open(bad).unwrap_err()), "state");
 }
 
 #[test]
