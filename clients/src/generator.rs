@@ -3,13 +3,13 @@
 //! observation), so a demo is written once for either.
 
 use anyhow::bail;
-use wmunit_model::wm::{RolloutSpec, WorldModel};
+use wmunit_model::wm::{self, RolloutSpec, SessionSpec, WorldModel};
 use wmunit_proto::v1 as pb;
 use wmunit_server::convert::cond_mode_from_pb;
 use wmunit_video::Frame;
 
 use crate::connect::Connect;
-use crate::remote::{Observation, Remote, RolloutInput};
+use crate::remote::{Observation, Remote, RemoteSession, RolloutInput};
 
 /// What a demo needs to know about the model behind a generator.
 #[derive(Debug, Clone, PartialEq)]
@@ -132,6 +132,134 @@ impl Generator {
                 Ok(out)
             }
         }
+    }
+}
+
+/// Interactive sessions opened on a generator, stepped together: each step gives every session
+/// its next chunk of actions and returns every session's frames. In-process the chunks share one
+/// batched step; against a server each session is an `Interact` call and the chunks go
+/// concurrently, so the server's scheduler batches them.
+pub enum Sessions<'g> {
+    Local {
+        wm: &'g WorldModel,
+        open: Vec<wm::Rollout>,
+    },
+    Remote {
+        rt: &'g tokio::runtime::Runtime,
+        open: Vec<RemoteSession>,
+    },
+}
+
+impl Generator {
+    /// Opens one session per spec (against a server, at most its `max_sessions` at once).
+    pub fn sessions(&mut self, specs: Vec<SessionSpec>) -> anyhow::Result<Sessions<'_>> {
+        match self {
+            Generator::Local(wm) => {
+                let open = specs
+                    .into_iter()
+                    .map(|s| wm.open(s))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Ok(Sessions::Local { wm, open })
+            }
+            Generator::Remote(c) => {
+                let Connection { remote, rt } = &mut **c;
+                let cap = remote.info.max_sessions as usize;
+                if specs.len() > cap {
+                    bail!(
+                        "{} sessions asked for at once; the server takes {cap}",
+                        specs.len()
+                    );
+                }
+                let opens = specs
+                    .into_iter()
+                    .map(|s| remote.session_open(&session_input(s)))
+                    .collect::<anyhow::Result<Vec<_>>>()?;
+                let open = rt.block_on(async {
+                    let mut out = Vec::with_capacity(opens.len());
+                    for o in opens {
+                        out.push(remote.interact(o).await?);
+                    }
+                    anyhow::Ok(out)
+                })?;
+                Ok(Sessions::Remote { rt, open })
+            }
+        }
+    }
+
+    /// How many sessions may be open at once (unbounded in-process; the server's limit).
+    pub fn max_sessions(&self) -> usize {
+        match self {
+            Generator::Local(_) => usize::MAX,
+            Generator::Remote(c) => c.remote.info.max_sessions as usize,
+        }
+    }
+}
+
+impl Sessions<'_> {
+    pub fn len(&self) -> usize {
+        match self {
+            Sessions::Local { open, .. } => open.len(),
+            Sessions::Remote { open, .. } => open.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Gives session `i` the raw actions `chunks[i]` (`[horizon, action_dim]`) and returns each
+    /// session's new frames.
+    pub fn step(&mut self, chunks: &[Vec<f32>]) -> anyhow::Result<Vec<Vec<Frame>>> {
+        if chunks.len() != self.len() {
+            bail!("{} chunks for {} sessions", chunks.len(), self.len());
+        }
+        match self {
+            Sessions::Local { wm, open } => {
+                for (r, a) in open.iter_mut().zip(chunks) {
+                    wm.extend(r, None, a)?;
+                }
+                let mut refs: Vec<&mut wm::Rollout> = open.iter_mut().collect();
+                Ok(wm.step(&mut refs)?)
+            }
+            Sessions::Remote { rt, open } => rt.block_on(async {
+                let replies = futures_util::future::join_all(
+                    open.iter_mut().zip(chunks).map(|(s, a)| s.chunk(a, None)),
+                );
+                replies
+                    .await
+                    .into_iter()
+                    .map(|r| r.map(|c| c.frames))
+                    .collect()
+            }),
+        }
+    }
+
+    /// Ends every session (against a server, each must end with OK).
+    pub fn close(self) -> anyhow::Result<()> {
+        match self {
+            Sessions::Local { .. } => Ok(()),
+            Sessions::Remote { rt, open } => rt.block_on(async {
+                for s in open {
+                    s.close().await?;
+                }
+                Ok(())
+            }),
+        }
+    }
+}
+
+/// The wire form of a session's opening (frames asked for raw).
+fn session_input(s: SessionSpec) -> RolloutInput {
+    RolloutInput {
+        observation: Observation::Frame(s.observation),
+        embodiment: s.embodiment,
+        state: s.state,
+        actions: Vec::new(),
+        chunks: 0,
+        steps: s.steps.map(|n| u32::try_from(n).unwrap_or(u32::MAX)),
+        guidance: s.guidance,
+        seed: s.seed,
+        raw_frames: true,
     }
 }
 

@@ -194,6 +194,129 @@ impl Remote {
     }
 }
 
+/// The client's side of one Interact session: one chunk of actions in, that chunk's frames out.
+pub struct RemoteSession {
+    tx: Option<tokio::sync::mpsc::Sender<pb::InteractRequest>>,
+    replies: tonic::Streaming<pb::InteractResponse>,
+    next: usize,
+    horizon: u32,
+    action_dim: u32,
+}
+
+impl Remote {
+    /// The opening message of a session from `input`'s observation, embodiment, first state,
+    /// steps, guidance and seed (its actions and chunks are not used).
+    pub fn session_open(&self, input: &RolloutInput) -> anyhow::Result<pb::SessionOpen> {
+        let e = self.embodiment(&input.embodiment)?;
+        Ok(pb::SessionOpen {
+            observation: Some(input.observation.to_pb()),
+            embodiment: Some(pb::session_open::Embodiment::EmbodimentName(
+                e.name.clone(),
+            )),
+            state: input.state.clone(),
+            steps: input.steps,
+            guidance: input.guidance,
+            seed: input.seed,
+            cond_mode: pb::CondMode::Unspecified as i32,
+            frame_encoding: if input.raw_frames {
+                pb::FrameEncoding::RawRgb8
+            } else {
+                pb::FrameEncoding::Png
+            } as i32,
+        })
+    }
+
+    /// Opens an Interact session.
+    pub async fn interact(&mut self, open: pb::SessionOpen) -> anyhow::Result<RemoteSession> {
+        let action_dim = match &open.embodiment {
+            Some(pb::session_open::Embodiment::EmbodimentName(n)) => self.embodiment(n)?.action_dim,
+            Some(pb::session_open::Embodiment::EmbodimentId(i)) => {
+                self.embodiment(&i.to_string())?.action_dim
+            }
+            None => bail!("the session's opening names no embodiment"),
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tx.send(pb::InteractRequest {
+            message: Some(pb::interact_request::Message::Open(open)),
+        })
+        .await
+        .map_err(|_| anyhow::anyhow!("the session's request stream closed at once"))?;
+        let replies = self
+            .client
+            .interact(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .map_err(|s| anyhow::anyhow!("session refused: {}", describe(&s)))?
+            .into_inner();
+        Ok(RemoteSession {
+            tx: Some(tx),
+            replies,
+            next: 0,
+            horizon: self.info.horizon,
+            action_dim,
+        })
+    }
+}
+
+impl RemoteSession {
+    /// Sends the next chunk's raw actions (`[horizon, action_dim]` rows; with the state at its
+    /// start when known) and waits for its frames.
+    pub async fn chunk(&mut self, actions: &[f32], state: Option<&[f32]>) -> anyhow::Result<Chunk> {
+        let k = self.next;
+        let tx = self
+            .tx
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("the session is closed"))?;
+        let message = pb::InteractRequest {
+            message: Some(pb::interact_request::Message::Chunk(pb::ActionChunk {
+                actions: Some(pb::FloatTensor {
+                    shape: vec![self.horizon, self.action_dim],
+                    data: actions.to_vec(),
+                }),
+                state: state.map(<[f32]>::to_vec).unwrap_or_default(),
+            })),
+        };
+        // A failed send means the call ended; the reply stream says why.
+        let _ = tx.send(message).await;
+        let reply = self
+            .replies
+            .message()
+            .await
+            .map_err(|s| anyhow::anyhow!("session failed at chunk {k}: {}", describe(&s)))?
+            .ok_or_else(|| anyhow::anyhow!("the session ended before chunk {k}"))?;
+        if reply.index as usize != k {
+            bail!("the server sent chunk {} where {k} was due", reply.index);
+        }
+        let timing = reply.timing.unwrap_or_default();
+        let frames = decode_frames(&pb::RolloutChunk {
+            index: reply.index,
+            chunks_total: reply.index + 1,
+            frames: reply.frames,
+            encoding: reply.encoding,
+            height: reply.height,
+            width: reply.width,
+            timing: None,
+        })
+        .map_err(anyhow::Error::msg)?;
+        self.next += 1;
+        Ok(Chunk {
+            index: k,
+            total: k + 1,
+            frames,
+            timing,
+        })
+    }
+
+    /// Closes the session and waits for the server to end it with OK.
+    pub async fn close(mut self) -> anyhow::Result<()> {
+        self.tx = None;
+        match self.replies.message().await {
+            Ok(None) => Ok(()),
+            Ok(Some(r)) => bail!("the server sent chunk {} after the session closed", r.index),
+            Err(s) => bail!("the session ended with {}", describe(&s)),
+        }
+    }
+}
+
 /// `CODE: message` of a gRPC status.
 pub fn describe(s: &tonic::Status) -> String {
     format!("{:?}: {}", s.code(), s.message())

@@ -11,6 +11,7 @@
 //! Each works on one pair of videos; [`summary`] accumulates per-video values into means with
 //! confidence intervals, and [`eval`] is the library part of the batch evaluation job.
 
+pub mod agreement;
 pub mod compare;
 pub mod epe;
 pub mod error;

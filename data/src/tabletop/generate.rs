@@ -121,7 +121,9 @@ pub fn replay(scene: Scene, effectors: Vec<Effector>) -> Trajectory {
     }
 }
 
-fn task_done(scene: &Scene, world: &World) -> bool {
+/// The task's success rule on a world: the object in its container and released, or pushed at
+/// least 0.6 of the asked distance along the asked direction.
+pub fn task_done(scene: &Scene, world: &World) -> bool {
     match scene.task {
         Task::PickPlace { object, container } => {
             let o = &world.objects[object];

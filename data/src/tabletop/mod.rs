@@ -17,6 +17,7 @@ mod raster;
 mod render;
 mod scene;
 mod script;
+mod sim;
 mod split;
 
 pub use agent::{Agent, Kind};
@@ -24,8 +25,8 @@ pub use dataset::{
     EpisodeRecord, GenReport, GenRequest, SCENES_FILE, VIDEO_KEY, read_records, write_dataset,
 };
 pub use generate::{
-    Config, Episode, Trajectory, agent_for, counterfactual, generate, record, render_frames,
-    replay, simulate,
+    Config, Episode, Trajectory, agent_for, counterfactual, episode_rng, generate, record,
+    render_frames, replay, simulate, task_done,
 };
 pub use hand::Hand;
 pub use humanoid::Arm;
@@ -36,4 +37,6 @@ pub use scene::{
     COLOURS, CONTAINER_COLOURS, Container, ContainerKind, Direction, Object, Scene, Shape, Task,
     Texture,
 };
+pub use script::Script;
+pub use sim::Sim;
 pub use split::Split;
