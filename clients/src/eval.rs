@@ -43,6 +43,9 @@ enum EvalSub {
     /// Does the world model follow its actions? ΔPSNR own − swapped, swap vs seed distance,
     /// effector tracking, objects found and (in-process) the action loss gap, per embodiment.
     Controllability(crate::controllability::ControllabilityArgs),
+    /// Run policies closed-loop in the world model and in the simulator from held-out first
+    /// frames: success rates, and whether the world model ranks policies as the simulator does.
+    Policy(crate::policy_eval::PolicyEvalArgs),
     /// Combine shard reports into the report of one unsharded run.
     Merge {
         /// Shard reports written by `wmunit eval --shard i/n --out PART`.
@@ -168,6 +171,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         }
         Some(EvalSub::Compare { a, b, out }) => return compare(&a, &b, out.as_ref()),
         Some(EvalSub::Controllability(c)) => return crate::controllability::run(c),
+        Some(EvalSub::Policy(p)) => return crate::policy_eval::run(p),
         None => {}
     }
     let config = EvalConfig {

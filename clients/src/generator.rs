@@ -203,10 +203,6 @@ impl Sessions<'_> {
         }
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// Gives session `i` the raw actions `chunks[i]` (`[horizon, action_dim]`) and returns each
     /// session's new frames.
     pub fn step(&mut self, chunks: &[Vec<f32>]) -> anyhow::Result<Vec<Vec<Frame>>> {

@@ -19,7 +19,10 @@ mod effector_position;
 mod eval;
 mod eval_server;
 mod generator;
+mod interact;
 mod object_position;
+mod policy;
+mod policy_eval;
 mod remote;
 mod resume;
 mod rollout;
@@ -84,6 +87,9 @@ enum Command {
     Serve(serve::ServeArgs),
     /// One rollout through a running server, written as a video.
     Rollout(rollout::RolloutArgs),
+    /// Run a policy closed-loop against a running server (an Interact session) from a held-out
+    /// episode's first frame, written as a video.
+    Interact(interact::InteractArgs),
 }
 
 /// Runs the CLI with the given arguments (the first is the program name).
@@ -124,6 +130,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(args) => demo::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Rollout(args) => rollout::run(args),
+        Command::Interact(args) => interact::run(args),
     }
 }
 

@@ -42,18 +42,26 @@ pub enum Variant {
 
 /// The tabletop policies by name, as `wmunit eval policy --policy` and `wmunit interact` take them.
 pub const TABLETOP_POLICIES: &[(&str, Variant, &str)] = &[
-    ("scripted", Variant::Scripted, "the closed-loop demonstrator"),
+    (
+        "scripted",
+        Variant::Scripted,
+        "the closed-loop demonstrator",
+    ),
     (
         "noisy",
-        Variant::Noisy(0.012),
+        Variant::Noisy(0.01),
         "the demonstrator with a random drift",
     ),
     (
         "biased",
-        Variant::Biased(0.06),
-        "the demonstrator misjudging the object's position by 0.06",
+        Variant::Biased(0.08),
+        "the demonstrator misjudging the object's position by 0.08",
     ),
-    ("lazy", Variant::Lazy(16), "the demonstrator stopping after 16 frames"),
+    (
+        "lazy",
+        Variant::Lazy(16),
+        "the demonstrator stopping after 16 frames",
+    ),
 ];
 
 /// The variant called `name`; an error lists the known ones.

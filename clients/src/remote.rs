@@ -210,9 +210,7 @@ impl Remote {
         let e = self.embodiment(&input.embodiment)?;
         Ok(pb::SessionOpen {
             observation: Some(input.observation.to_pb()),
-            embodiment: Some(pb::session_open::Embodiment::EmbodimentName(
-                e.name.clone(),
-            )),
+            embodiment: Some(pb::session_open::Embodiment::EmbodimentName(e.name.clone())),
             state: input.state.clone(),
             steps: input.steps,
             guidance: input.guidance,

@@ -65,19 +65,29 @@ mod tests {
     #[test]
     fn wilson_matches_the_textbook_values() {
         // statsmodels' proportion_confint(method="wilson") (tools/agreement_reference.py).
-        let close = |a: (f64, f64), b: (f64, f64)| {
-            (a.0 - b.0).abs() < 5e-5 && (a.1 - b.1).abs() < 5e-5
-        };
+        let close =
+            |a: (f64, f64), b: (f64, f64)| (a.0 - b.0).abs() < 5e-5 && (a.1 - b.1).abs() < 5e-5;
         assert!(close(wilson(0, 10), (0.0, 0.2775)), "{:?}", wilson(0, 10));
-        assert!(close(wilson(5, 10), (0.2366, 0.7634)), "{:?}", wilson(5, 10));
-        assert!(close(wilson(45, 50), (0.7864, 0.9565)), "{:?}", wilson(45, 50));
+        assert!(
+            close(wilson(5, 10), (0.2366, 0.7634)),
+            "{:?}",
+            wilson(5, 10)
+        );
+        assert!(
+            close(wilson(45, 50), (0.7864, 0.9565)),
+            "{:?}",
+            wilson(45, 50)
+        );
         assert_eq!(wilson(0, 0), (0.0, 1.0));
     }
 
     #[test]
     fn spearman_handles_order_ties_and_constants() {
         assert_eq!(ranks(&[10.0, 30.0, 20.0, 20.0]), vec![1.0, 4.0, 2.5, 2.5]);
-        assert_eq!(spearman(&[1.0, 2.0, 3.0, 4.0], &[10.0, 20.0, 35.0, 90.0]), Some(1.0));
+        assert_eq!(
+            spearman(&[1.0, 2.0, 3.0, 4.0], &[10.0, 20.0, 35.0, 90.0]),
+            Some(1.0)
+        );
         assert_eq!(spearman(&[1.0, 2.0, 3.0], &[3.0, 2.0, 1.0]), Some(-1.0));
         // One swapped pair of four: 1 − 6·2/(4·15) = 0.8.
         let r = spearman(&[1.0, 2.0, 3.0, 4.0], &[1.0, 3.0, 2.0, 4.0]).unwrap();

@@ -293,7 +293,10 @@ fn a_session_fed_chunk_by_chunk_equals_the_rollout() {
             .find(|e| e.name == one.embodiment)
             .unwrap()
             .action_dim;
-    let want = wm.rollout(vec![one.clone()], |_, _, _| {}).unwrap().remove(0);
+    let want = wm
+        .rollout(vec![one.clone()], |_, _, _| {})
+        .unwrap()
+        .remove(0);
     let mut session = wm
         .open(SessionSpec {
             observation: one.observation.clone(),
@@ -313,7 +316,9 @@ fn a_session_fed_chunk_by_chunk_equals_the_rollout() {
     }
     assert_eq!(got, want);
     // A wrong chunk is refused with the field named, and the session is unchanged.
-    let e = wm.extend(&mut session, None, &one.actions[..per - 1]).unwrap_err();
+    let e = wm
+        .extend(&mut session, None, &one.actions[..per - 1])
+        .unwrap_err();
     assert_eq!(field(e), "actions");
     let e = wm
         .extend(&mut session, Some(&[f32::NAN; 1]), &one.actions[..per])
