@@ -1,7 +1,8 @@
 #![allow(clippy::unwrap_used)]
 //! The server driven by a client nobody here wrote: Python grpcio with stubs generated from
 //! `proto/` by grpcio-tools, plus grpcio's health and reflection clients
-//! (`tests/python/grpc_client_test.py`).
+//! (`tests/python/grpc_client_test.py`), and the closed-loop Interact example users get
+//! (`clients/python/interact_example.py --check`).
 //!
 //! Needs a Python with `tests/python/requirements.txt` installed: `$WMUNIT_PYTHON`, else
 //! `python3`. Where it is missing the test is skipped with a message, unless
@@ -15,6 +16,8 @@ use std::process::Command;
 use serve_support::TestServer;
 use serve_support::pki::Pki;
 use wmunit_server::{Auth, OpenService, ServerConfig};
+
+const CLIENT_TEST: &str = "tests/python/grpc_client_test.py";
 
 fn python() -> String {
     std::env::var("WMUNIT_PYTHON").unwrap_or_else(|_| "python3".into())
@@ -38,9 +41,9 @@ fn python_has_grpc(python: &str) -> Result<(), String> {
     }
 }
 
-/// Runs the script against the server at `server` (host:port) with `extra` (CA and token files), or
-/// skips (see the module docs).
-fn run_script(test: &str, server: &str, extra: &[&Path]) {
+/// Runs `script` (from the repository root) against the server at `server` (host:port) with
+/// `extra` arguments, or skips (see the module docs).
+fn run_script(test: &str, script: &str, server: &str, extra: &[&std::ffi::OsStr]) {
     let py = python();
     if let Err(why) = python_has_grpc(&py) {
         let msg = format!(
@@ -57,13 +60,11 @@ fn run_script(test: &str, server: &str, extra: &[&Path]) {
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut cmd = Command::new(&py);
-    cmd.arg(root.join("tests/python/grpc_client_test.py"))
+    cmd.arg(root.join(script))
         .args(["--server", server])
         .arg("--proto-dir")
-        .arg(root.join("proto"));
-    if let [ca, token] = extra {
-        cmd.arg("--tls-ca").arg(ca).arg("--token-file").arg(token);
-    }
+        .arg(root.join("proto"))
+        .args(extra);
     let out = cmd.output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -79,7 +80,33 @@ fn run_script(test: &str, server: &str, extra: &[&Path]) {
 fn python_grpcio_client_drives_the_server() {
     let s = TestServer::start(ServerConfig::default());
     let server = s.url.trim_start_matches("http://").to_string();
-    run_script("python_grpcio_client_drives_the_server", &server, &[]);
+    run_script(
+        "python_grpcio_client_drives_the_server",
+        CLIENT_TEST,
+        &server,
+        &[],
+    );
+    s.shutdown();
+}
+
+#[test]
+fn python_interact_example_runs_a_closed_loop_session() {
+    let s = TestServer::start(ServerConfig::default());
+    let server = s.url.trim_start_matches("http://").to_string();
+    run_script(
+        "python_interact_example_runs_a_closed_loop_session",
+        "clients/python/interact_example.py",
+        &server,
+        &[
+            "--chunks".as_ref(),
+            "3".as_ref(),
+            "--steps".as_ref(),
+            "2".as_ref(),
+            "--check".as_ref(),
+        ],
+    );
+    let m = s.metrics();
+    assert_eq!((m.sessions_completed, m.sessions_invalid), (1, 1), "{m:?}");
     s.shutdown();
 }
 
@@ -101,8 +128,14 @@ fn python_grpcio_client_connects_over_tls_with_a_token() {
     let port = s.url.rsplit(':').next().unwrap().to_string();
     run_script(
         "python_grpcio_client_connects_over_tls_with_a_token",
+        CLIENT_TEST,
         &format!("localhost:{port}"),
-        &[&pki.ca, &token],
+        &[
+            "--tls-ca".as_ref(),
+            pki.ca.as_os_str(),
+            "--token-file".as_ref(),
+            token.as_os_str(),
+        ],
     );
     s.shutdown();
 }

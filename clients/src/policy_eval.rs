@@ -152,7 +152,7 @@ impl Start {
         Sim::new(
             self.scene.clone(),
             self.agent.clone(),
-            self.config.clone(),
+            self.config,
             &self.state,
         )
     }
@@ -284,7 +284,6 @@ fn in_simulator(
 }
 
 /// Runs policy `name` in the world model from every start, a group of sessions at a time.
-#[allow(clippy::too_many_arguments)]
 fn in_world_model(
     generator: &mut Generator,
     starts: &[Start],

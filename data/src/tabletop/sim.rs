@@ -111,7 +111,7 @@ mod tests {
             let mut sim = Sim::new(
                 ep.trajectory.scene.clone(),
                 agent,
-                config.clone(),
+                config,
                 &ep.states[..dim],
             );
             assert_eq!(sim.frame(), &ep.frames[0]);
