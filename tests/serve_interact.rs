@@ -241,3 +241,43 @@ fn shutdown_ends_an_open_session_unavailable_after_its_chunks() {
     assert_eq!(e.code(), Code::Unavailable);
     assert!(e.message().contains("after 1 chunks"), "{}", e.message());
 }
+
+#[test]
+fn bench_serve_runs_interactive_clients() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let args = [
+        "wmunit",
+        "bench",
+        "serve",
+        "--sessions",
+        "--clients",
+        "3",
+        "--duration-s",
+        "1",
+        "--max-batch",
+        "2",
+        "--chunks",
+        "2",
+        "--steps",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+    ];
+    assert_eq!(
+        wmunit_cli::main_with_args(args),
+        std::process::ExitCode::SUCCESS
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let run = &r["runs"][0];
+    assert_eq!(run["errors"], 0, "{r}");
+    let sessions = run["sessions"].as_u64().unwrap();
+    assert!(sessions >= 3, "{r}");
+    assert_eq!(run["chunks"].as_u64().unwrap(), 2 * sessions);
+    let (p50, p99) = (
+        run["chunk_p50_ms"].as_f64().unwrap(),
+        run["chunk_p99_ms"].as_f64().unwrap(),
+    );
+    assert!(p50 > 0.0 && p99 >= p50, "{r}");
+}

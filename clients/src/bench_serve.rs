@@ -3,6 +3,11 @@
 //! value. Reports time to first chunk (p50/p99), rollout latency, chunks/s and frames/s, the mean
 //! batch the scheduler formed, errors, and the process's peak memory (VmHWM); then the batching
 //! efficiency (chunks/s at the largest max-batch over the smallest).
+//!
+//! With `--sessions`, each client is an interactive one instead: it opens an Interact session,
+//! sends its chunks one at a time, each only after the previous chunk's frames arrived (as a
+//! policy does), closes it and opens the next. Then the report gives the time per chunk as the
+//! client sees it (p50/p99) and sessions/s.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -39,6 +44,10 @@ pub struct ServeBenchArgs {
     /// Comma-separated --max-batch values to compare.
     #[arg(long, default_value = "8,1")]
     max_batch: String,
+    /// Interactive clients: each runs Interact sessions of `--chunks` chunks, one chunk per
+    /// round trip.
+    #[arg(long)]
+    sessions: bool,
     /// Ask for raw RGB8 frames instead of PNG.
     #[arg(long)]
     raw_frames: bool,
@@ -66,6 +75,16 @@ struct Run {
     mean_batch: f64,
     server_step_ms_mean: f64,
     peak_rss_mib: f64,
+    /// `--sessions`: sessions run to the end, and the time per chunk as the client saw it (from
+    /// sending the chunk to its frames arriving).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sessions: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sessions_per_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    chunk_p50_ms: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    chunk_p99_ms: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -82,6 +101,7 @@ struct Report {
 #[derive(Default)]
 struct Tally {
     ttfc_ms: Vec<f64>,
+    chunk_ms: Vec<f64>,
     rollout_ms: Vec<f64>,
     chunks: usize,
     frames: usize,
@@ -173,15 +193,25 @@ pub fn run(args: ServeBenchArgs) -> anyhow::Result<()> {
         let config = ServerConfig {
             max_batch,
             max_queue: args.clients.max(32),
+            max_sessions: args.clients.max(16),
             limits: Limits::default(),
             shutdown_grace: Duration::from_secs(5),
             ..ServerConfig::default()
         };
         let run = rt.block_on(load(model, config, &args, chunks))?;
-        eprintln!(
-            "  {:.2} chunks/s, ttfc p50 {:.0} ms p99 {:.0} ms, mean batch {:.2}, {} errors",
-            run.chunks_per_s, run.ttfc_p50_ms, run.ttfc_p99_ms, run.mean_batch, run.errors
-        );
+        match (run.chunk_p50_ms, run.chunk_p99_ms) {
+            (Some(p50), Some(p99)) => eprintln!(
+                "  {:.2} chunks/s, {:.2} sessions/s, chunk p50 {p50:.0} ms p99 {p99:.0} ms, mean batch {:.2}, {} errors",
+                run.chunks_per_s,
+                run.sessions_per_s.unwrap_or(0.0),
+                run.mean_batch,
+                run.errors
+            ),
+            _ => eprintln!(
+                "  {:.2} chunks/s, ttfc p50 {:.0} ms p99 {:.0} ms, mean batch {:.2}, {} errors",
+                run.chunks_per_s, run.ttfc_p50_ms, run.ttfc_p99_ms, run.mean_batch, run.errors
+            ),
+        }
         runs.push(run);
     }
     let speedup = {
@@ -208,6 +238,21 @@ pub fn run(args: ServeBenchArgs) -> anyhow::Result<()> {
         "errors",
         "peak_MiB"
     );
+    if args.sessions {
+        println!(
+            "sessions mode: rollouts = sessions, ttfc = the first chunk's round trip; per chunk:"
+        );
+        for r in &runs {
+            println!(
+                "max_batch {:>2}: {} sessions ({:.2}/s), chunk p50 {:.0} ms p99 {:.0} ms",
+                r.max_batch,
+                r.sessions.unwrap_or(0),
+                r.sessions_per_s.unwrap_or(0.0),
+                r.chunk_p50_ms.unwrap_or(f64::NAN),
+                r.chunk_p99_ms.unwrap_or(f64::NAN)
+            );
+        }
+    }
     for r in &runs {
         println!(
             "{:>9} {:>7} {:>8} {:>9.2} {:>9.1} {:>8.0}ms {:>8.0}ms {:>9.0}ms {:>10.2} {:>6} {:>9.0}",
@@ -281,6 +326,7 @@ async fn load(
         let e = e.clone();
         let steps = args.steps;
         let raw_frames = args.raw_frames;
+        let sessions = args.sessions;
         let (w, h) = (info.width, info.height);
         tasks.push(tokio::spawn(async move {
             let mut remote = match Remote::connect(&url, &Connect::plain()).await {
@@ -313,6 +359,25 @@ async fn load(
                     raw_frames,
                 };
                 let t0 = Instant::now();
+                if sessions {
+                    let result = session(&mut remote, &input).await;
+                    let mut t = tally.lock().await;
+                    match result {
+                        Ok((frames, per_chunk)) => {
+                            t.rollouts += 1;
+                            t.chunks += per_chunk.len();
+                            t.frames += frames;
+                            t.rollout_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                            t.ttfc_ms.extend(per_chunk.first().copied());
+                            t.chunk_ms.extend(per_chunk);
+                        }
+                        Err(err) => {
+                            t.errors += 1;
+                            t.first_error.get_or_insert(format!("{err:#}"));
+                        }
+                    }
+                    continue;
+                }
                 let mut ttfc = None;
                 let result = match remote.request(&input) {
                     Ok(req) => {
@@ -380,5 +445,26 @@ async fn load(
         mean_batch: mean(metrics.batch_size.as_ref()),
         server_step_ms_mean: mean(metrics.step_ms.as_ref()),
         peak_rss_mib: peak_rss_mib(),
+        sessions: args.sessions.then_some(t.rollouts),
+        sessions_per_s: args.sessions.then_some(t.rollouts as f64 / elapsed),
+        chunk_p50_ms: args.sessions.then(|| percentile(&mut t.chunk_ms, 0.5)),
+        chunk_p99_ms: args.sessions.then(|| percentile(&mut t.chunk_ms, 0.99)),
     })
+}
+
+/// One Interact session of `input`'s chunks, one chunk per round trip: the frames received and
+/// each chunk's round trip in milliseconds.
+async fn session(remote: &mut Remote, input: &RolloutInput) -> anyhow::Result<(usize, Vec<f64>)> {
+    let open = remote.session_open(input)?;
+    let mut s = remote.interact(open).await?;
+    let per = input.actions.len() / input.chunks.max(1);
+    let mut frames = 0;
+    let mut ms = Vec::with_capacity(input.chunks);
+    for chunk in input.actions.chunks_exact(per.max(1)) {
+        let t = Instant::now();
+        frames += s.chunk(chunk, None).await?.frames.len();
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    s.close().await?;
+    Ok((frames, ms))
 }

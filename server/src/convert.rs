@@ -478,8 +478,13 @@ pub fn chunk_spec(
         None
     } else {
         Some(state(e, &chunk.state, None).map_err(|err| Invalid {
+            // A wrong length (not a bad value) also has the option of sending none.
+            expected: if err.field == "state" {
+                format!("{} (or none, to derive it)", err.expected)
+            } else {
+                err.expected
+            },
             field: format!("chunk.{}", err.field),
-            expected: format!("{} (or none, to derive it)", err.expected),
         })?)
     };
     Ok(ChunkSpec { state, actions })
