@@ -281,3 +281,26 @@ fn bench_serve_runs_interactive_clients() {
     );
     assert!(p50 > 0.0 && p99 >= p50, "{r}");
 }
+
+#[test]
+fn a_session_past_its_deadline_ends_with_deadline_exceeded() {
+    let s = TestServer::start(config(2, Duration::from_secs(60)));
+    let info = s.info();
+    let messages = session_messages(&request(&info, 1, 5, 1));
+    let mut c = s.client();
+    let e = s.rt.block_on(async {
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tx.send(messages[0].clone()).await.unwrap();
+        let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+        req.set_timeout(Duration::from_millis(300));
+        let mut replies = c.interact(req).await.unwrap().into_inner();
+        tx.send(messages[1].clone()).await.unwrap();
+        assert!(replies.message().await.unwrap().is_some());
+        // The client keeps the session open past the call's deadline.
+        replies.message().await.err().unwrap()
+    });
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    s.wait_for(10, "the session freed", |m| {
+        m.sessions_open == 0 && m.sessions_timed_out == 1
+    });
+}
