@@ -31,6 +31,10 @@ use wmunit_model::wm::{
 };
 
 use crate::resume;
+use wmunit_model::distributed::{
+    Collective, Single, TcpRank, all_reduce_gradients, all_reduce_mean, check_identical, rows_of,
+    select,
+};
 
 #[derive(Args)]
 pub struct WmArgs {
@@ -126,6 +130,20 @@ pub struct WmArgs {
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Data-parallel training: how many ranks (processes, typically one per machine) run this
+    /// same command, each with its own --rank; --batch is the global batch, split across them.
+    #[arg(long, default_value_t = 1)]
+    world_size: usize,
+    /// This process's rank, 0 to --world-size − 1. Rank 0 listens on --master, saves the
+    /// checkpoints, evaluates and logs; the others only compute.
+    #[arg(long, default_value_t = 0)]
+    rank: usize,
+    /// `host:port` where rank 0 listens and the other ranks connect (with --world-size above 1).
+    #[arg(long)]
+    master: Option<String>,
+    /// Seconds to wait for every rank to join.
+    #[arg(long, default_value_t = 600.0)]
+    join_timeout_s: f64,
 }
 
 const STATE_FILE: &str = "train_state.json";
@@ -564,6 +582,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         )
     };
     let mut step = 0usize;
+    // Seeded, so every rank of a data-parallel run (and every rerun) starts from the same weights.
+    device.seed(args.seed);
     let mut model: Dit = config.dit.init(&device);
     let mut ema: Dit = config.dit.init(&plain);
     let mut optim = AdamWConfig::new()
@@ -625,6 +645,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         ema = ema_update(ema, &model.valid(), 0.0);
     }
     assemble(ema.clone())?;
+    let collective = join_ranks(&args, &config)?;
+    let collective = &*collective;
+    check_identical(&model, collective).map_err(anyhow::Error::msg)?;
+    let lead = collective.rank() == 0;
     let params = model.num_params();
     eprintln!(
         "world model: mode {cond}, {params} DiT parameters, {}x{} frames, chunks of {}",
@@ -681,13 +705,6 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         let keep: Vec<bool> = (0..n).map(|_| !rng.chance(config.cond_dropout)).collect();
         let tau = config.train_times.sample_batch(&mut rng, n);
         let noise: Vec<f32> = (0..n * lat * per).map(|_| rng.normal() as f32).collect();
-        let cond_in = config.cond.condition(
-            tokenizer.as_ref(),
-            &config.unit_features,
-            &chunks,
-            &keep,
-            &device,
-        )?;
         let latents =
             Tensor::<5>::from_data(TensorData::new(latents, [n, lat + 1, c, lh, lw]), &device);
         let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), &device);
@@ -699,19 +716,51 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 noise: Tensor::<5>::from_data(TensorData::new(eps, [n, 1, c, lh, lw]), &device),
             }
         });
-        let loss = flow_matching_losses_with(
-            &model,
-            latents,
-            &cond_in,
-            &tau,
-            noise,
-            context.as_ref(),
-            config.train_moving_weight,
-        )
-        .mean();
-        loss_sum += f64::from(loss.clone().into_scalar::<f32>());
+        // Data-parallel: this rank's share of the batch, which was drawn whole above, the same
+        // on every rank.
+        let rows = rows_of(n, collective.world_size(), collective.rank());
+        let (chunks, keep, tau, latents, noise, context) =
+            if collective.world_size() == 1 || rows.is_empty() {
+                (chunks, keep, tau, latents, noise, context)
+            } else {
+                (
+                    chunks.select(&rows),
+                    select(&keep, 1, &rows),
+                    select(&tau, 1, &rows),
+                    shard5(latents, &rows),
+                    shard5(noise, &rows),
+                    context.map(|c| ContextNoise {
+                        tau: select(&c.tau, 1, &rows),
+                        noise: shard5(c.noise, &rows),
+                    }),
+                )
+            };
+        let (grads, loss) = if rows.is_empty() {
+            (GradientsParams::new(), 0.0)
+        } else {
+            let cond_in = config.cond.condition(
+                tokenizer.as_ref(),
+                &config.unit_features,
+                &chunks,
+                &keep,
+                &device,
+            )?;
+            let loss = flow_matching_losses_with(
+                &model,
+                latents,
+                &cond_in,
+                &tau,
+                noise,
+                context.as_ref(),
+                config.train_moving_weight,
+            )
+            .mean();
+            let value = f64::from(loss.clone().into_scalar::<f32>());
+            (GradientsParams::from_grads(loss.backward(), &model), value)
+        };
+        let (grads, _) = all_reduce_gradients(&model, grads, rows.len(), collective)?;
+        loss_sum += all_reduce_mean(loss, rows.len(), collective)?;
         loss_n += 1;
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
         ema = ema_update(
             ema,
@@ -719,7 +768,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             args.ema.min(1.0 - 1.0 / (step + 2) as f64),
         );
         step += 1;
-        if step.is_multiple_of(args.log_every) || step == args.steps {
+        if lead && (step.is_multiple_of(args.log_every) || step == args.steps) {
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
                 "step {step}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s ({:.1} samples/s)",
@@ -732,10 +781,11 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             loss_sum = 0.0;
             loss_n = 0;
         }
-        if step.is_multiple_of(args.save_every) || step == end {
+        if lead && (step.is_multiple_of(args.save_every) || step == end) {
             save(&args, &assemble(ema.clone())?, &model, &optim, step, cond)?;
         }
-        if !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == end) {
+        if lead && !eval_sources.is_empty() && (step.is_multiple_of(args.eval_every) || step == end)
+        {
             let wm = assemble(ema.clone())?;
             let report = evaluate(
                 &wm,
@@ -773,8 +823,80 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             writeln!(f, "{}", serde_json::to_string(&report)?)?;
         }
     }
-    println!("trained {} to step {step}", args.out.display());
+    if lead {
+        println!("trained {} to step {step}", args.out.display());
+    }
     Ok(())
+}
+
+/// The rows `rows` of a `[B, ...]` tensor.
+fn shard5(t: Tensor<5>, rows: &[usize]) -> Tensor<5> {
+    let device = t.device();
+    let idx: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
+    let n = idx.len();
+    t.select(
+        0,
+        Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(idx, [n]), &device),
+    )
+}
+
+/// The data-parallel group of this run: alone with --world-size 1, else over TCP through
+/// --master, refusing ranks whose model, batch, seed, schedule or data differ.
+fn join_ranks(args: &WmArgs, config: &WmConfig) -> anyhow::Result<Box<dyn Collective>> {
+    if args.world_size <= 1 {
+        if args.rank != 0 {
+            bail!("--rank {} without --world-size above 1", args.rank);
+        }
+        return Ok(Box::new(Single));
+    }
+    if args.batch < args.world_size {
+        bail!(
+            "--batch {} is the global batch: it must give each of the {} ranks a sample",
+            args.batch,
+            args.world_size
+        );
+    }
+    let Some(master) = &args.master else {
+        bail!(
+            "--world-size {} needs --master host:port (where rank 0 listens)",
+            args.world_size
+        );
+    };
+    if !(args.join_timeout_s.is_finite() && args.join_timeout_s > 0.0) {
+        bail!("--join-timeout-s must be a positive number of seconds");
+    }
+    // What every rank must agree on, hashed (FNV-1a).
+    let agreed = format!(
+        "{}|{}|{}|{}|{}|{:?}|{:?}|{}",
+        serde_json::to_string(config)?,
+        args.batch,
+        args.seed,
+        args.steps,
+        args.lr,
+        args.data,
+        args.init,
+        args.resume
+    );
+    let hash = agreed.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    eprintln!(
+        "rank {} of {}: joining through {master}",
+        args.rank, args.world_size
+    );
+    let rank = TcpRank::join(
+        args.world_size,
+        args.rank,
+        master,
+        hash,
+        std::time::Duration::from_secs_f64(args.join_timeout_s),
+    )
+    .map_err(anyhow::Error::msg)?;
+    eprintln!(
+        "rank {} of {}: every rank joined",
+        args.rank, args.world_size
+    );
+    Ok(Box::new(rank))
 }
 
 fn save(

@@ -1,4 +1,5 @@
 //! Helpers shared by the training tests.
+#![allow(dead_code)]
 
 use std::path::Path;
 

@@ -139,6 +139,9 @@ pub fn all_reduce_mean(
     samples: usize,
     collective: &dyn Collective,
 ) -> Result<f64, CollectiveError> {
+    if collective.world_size() == 1 {
+        return Ok(value);
+    }
     let mut buf = [(value * samples as f64) as f32, samples as f32];
     collective.all_reduce_sum(&mut buf)?;
     Ok(if buf[1] > 0.0 {

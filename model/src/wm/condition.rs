@@ -286,4 +286,16 @@ impl ChunkBatch {
         self.state.extend_from_slice(state);
         self.embodiment_ids.push(embodiment_id);
     }
+
+    /// The chunks at `rows`, in that order (a data-parallel rank's share of a batch).
+    pub fn select(&self, rows: &[usize]) -> ChunkBatch {
+        let per = self.horizon * UNIFIED_DIM;
+        ChunkBatch {
+            actions: crate::distributed::select(&self.actions, per, rows),
+            state: crate::distributed::select(&self.state, UNIFIED_DIM, rows),
+            embodiment_ids: crate::distributed::select(&self.embodiment_ids, 1, rows),
+            horizon: self.horizon,
+            frames_per_latent: self.frames_per_latent,
+        }
+    }
 }

@@ -1,0 +1,169 @@
+#![allow(clippy::unwrap_used)]
+//! `wmunit train wm` data-parallel through the real CLI: two ranks (here two threads of this
+//! process, talking TCP through --master on 127.0.0.1) train from the same --init checkpoint and
+//! end with the weights of the single-process run of the same global batch, within float
+//! tolerance; bad rank settings are refused before anything trains.
+
+mod common;
+
+use std::process::ExitCode;
+
+fn run(args: &[&str]) -> ExitCode {
+    wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
+}
+
+/// Every f32 tensor of a safetensors file, by name.
+fn weights(path: &std::path::Path) -> Vec<(String, Vec<f32>)> {
+    common::tensor_bytes(path)
+        .into_iter()
+        .map(|(name, bytes)| {
+            let v = bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (name, v)
+        })
+        .collect()
+}
+
+#[test]
+fn two_ranks_train_like_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let generate = [
+        "data",
+        "gen",
+        "--out",
+        &p("human"),
+        "--embodiment",
+        "human",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+    ];
+    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    let ae = [
+        "train",
+        "autoencoder",
+        "--data",
+        &p("human"),
+        "--out",
+        &p("ae"),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+    ];
+    assert_eq!(run(&ae), ExitCode::SUCCESS);
+    let (data, ae_dir, cache) = (p("human"), p("ae"), p("cache"));
+    let train = |out: &str, steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "wm",
+            "--data",
+            &data,
+            "--autoencoder",
+            &ae_dir,
+            "--cond",
+            "raw",
+            "--out",
+            out,
+            "--steps",
+            steps,
+            "--batch",
+            "4",
+            "--hidden",
+            "32",
+            "--depth",
+            "1",
+            "--heads",
+            "2",
+            "--lr",
+            "1e-2",
+            "--ema",
+            "0",
+            "--seed",
+            "2",
+            "--context-noise",
+            "0.2",
+            "--log-every",
+            "1",
+            "--latent-cache",
+            &cache,
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    let base = p("base");
+    assert_eq!(train(&base, "1", &[]), ExitCode::SUCCESS);
+    let single = p("single");
+    assert_eq!(train(&single, "3", &["--init", &base]), ExitCode::SUCCESS);
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let master = format!("127.0.0.1:{port}");
+    let dp = p("dp");
+    let codes: Vec<ExitCode> = std::thread::scope(|s| {
+        let handles: Vec<_> = ["0", "1"]
+            .into_iter()
+            .map(|rank| {
+                let (dp, base, master) = (&dp, &base, &master);
+                let train = &train;
+                s.spawn(move || {
+                    train(
+                        dp,
+                        "3",
+                        &[
+                            "--init",
+                            base,
+                            "--world-size",
+                            "2",
+                            "--rank",
+                            rank,
+                            "--master",
+                            master,
+                            "--join-timeout-s",
+                            "60",
+                        ],
+                    )
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(codes, vec![ExitCode::SUCCESS; 2]);
+    let file = |d: &str| dir.path().join(d).join("model.safetensors");
+    let (a, b, start) = (
+        weights(&file("dp")),
+        weights(&file("single")),
+        weights(&file("base")),
+    );
+    assert_eq!(a.len(), b.len());
+    let (mut worst, mut moved) = (0.0f64, 0.0f64);
+    for (((na, va), (nb, vb)), (_, v0)) in a.iter().zip(&b).zip(&start) {
+        assert_eq!(na, nb);
+        let scale = vb.iter().map(|v| f64::from(v.abs())).sum::<f64>() / vb.len().max(1) as f64;
+        for ((x, y), z) in va.iter().zip(vb).zip(v0) {
+            worst = worst.max(f64::from((x - y).abs()) / (f64::from(y.abs()) + scale + 1e-12));
+            moved = moved.max(f64::from((y - z).abs()));
+        }
+    }
+    eprintln!("data-parallel vs single process: largest relative difference {worst:.2e}");
+    assert!(worst < 1e-3, "{worst}");
+    assert!(moved > 0.0, "the three steps changed nothing");
+
+    // Refused before training: no --master, a rank outside the world, a global batch smaller
+    // than the world.
+    for extra in [
+        &["--world-size", "2"][..],
+        &["--world-size", "2", "--rank", "2", "--master", &master],
+        &["--rank", "1"],
+        &["--world-size", "8", "--rank", "1", "--master", &master],
+    ] {
+        assert_ne!(train(&p("bad"), "1", extra), ExitCode::SUCCESS, "{extra:?}");
+    }
+}
