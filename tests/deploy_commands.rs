@@ -100,7 +100,12 @@ fn every_command_line_in_deploy_parses() {
     let mut lines = dockerfile_cmds();
     assert!(!lines.is_empty(), "the Dockerfile has an exec-form CMD");
     for f in k8s_files() {
-        lines.extend(manifest_args(&f));
+        // The Job controller's index, as Kubernetes expands it.
+        lines.extend(manifest_args(&f).into_iter().map(|args| {
+            args.into_iter()
+                .map(|a| a.replace("$(JOB_COMPLETION_INDEX)", "0"))
+                .collect::<Vec<_>>()
+        }));
     }
     for script in ["eval-array.sbatch", "eval-merge.sbatch"] {
         lines.push(slurm_command(
@@ -113,8 +118,19 @@ fn every_command_line_in_deploy_parses() {
             ],
         ));
     }
-    // The Deployment, both jobs, the two Slurm steps and the Dockerfile's CMDs.
-    assert!(lines.len() >= 6, "{lines:?}");
+    lines.push(slurm_command(
+        &deploy().join("slurm/train.sbatch"),
+        &[
+            ("DATA", "d"),
+            ("WEIGHTS", "w"),
+            ("CKPT", "c"),
+            ("CACHE", "/tmp/cache"),
+            ("MASTER", "node1:29500"),
+        ],
+    ));
+    // The Deployment, the evaluation and training jobs, the three Slurm steps and the
+    // Dockerfile's CMDs.
+    assert!(lines.len() >= 8, "{lines:?}");
     for args in &lines {
         if let Err(e) = wmunit_cli::check_args(with_program(args)) {
             panic!("`wmunit {}` does not parse:\n{e}", args.join(" "));

@@ -132,13 +132,15 @@ pub struct WmArgs {
     device: String,
     /// Data-parallel training: how many ranks (processes, typically one per machine) run this
     /// same command, each with its own --rank; --batch is the global batch, split across them.
-    #[arg(long, default_value_t = 1)]
-    world_size: usize,
-    /// This process's rank, 0 to --world-size − 1. Rank 0 listens on --master, saves the
-    /// checkpoints, evaluates and logs; the others only compute.
-    #[arg(long, default_value_t = 0)]
-    rank: usize,
-    /// `host:port` where rank 0 listens and the other ranks connect (with --world-size above 1).
+    /// With --master and no --world-size: $WMUNIT_WORLD_SIZE, $SLURM_NTASKS or $WORLD_SIZE.
+    #[arg(long)]
+    world_size: Option<usize>,
+    /// This process's rank, 0 to --world-size − 1. Rank 0 listens on --master's port, saves the
+    /// checkpoints, evaluates and logs; the others only compute. With --master and no --rank:
+    /// $WMUNIT_RANK, $SLURM_PROCID or $RANK.
+    #[arg(long)]
+    rank: Option<usize>,
+    /// `host:port` of rank 0, where the other ranks connect (rank 0 listens on the port).
     #[arg(long)]
     master: Option<String>,
     /// Seconds to wait for every rank to join.
@@ -843,25 +845,56 @@ fn shard5(t: Tensor<5>, rows: &[usize]) -> Tensor<5> {
 /// The data-parallel group of this run: alone with --world-size 1, else over TCP through
 /// --master, refusing ranks whose model, batch, seed, schedule or data differ.
 fn join_ranks(args: &WmArgs, config: &WmConfig) -> anyhow::Result<Box<dyn Collective>> {
-    if args.world_size <= 1 {
-        if args.rank != 0 {
-            bail!("--rank {} without --world-size above 1", args.rank);
-        }
-        return Ok(Box::new(Single));
-    }
-    if args.batch < args.world_size {
-        bail!(
-            "--batch {} is the global batch: it must give each of the {} ranks a sample",
-            args.batch,
-            args.world_size
-        );
-    }
     let Some(master) = &args.master else {
-        bail!(
-            "--world-size {} needs --master host:port (where rank 0 listens)",
-            args.world_size
-        );
+        match (args.world_size, args.rank) {
+            (None | Some(1), None | Some(0)) => return Ok(Box::new(Single)),
+            (Some(w), _) if w > 1 => {
+                bail!("--world-size {w} needs --master host:port (where rank 0 listens)")
+            }
+            (_, r) => bail!(
+                "--rank {} without --master and --world-size",
+                r.unwrap_or(0)
+            ),
+        }
     };
+    // Launchers set these per process (srun, torchrun-like tools); the flags take precedence.
+    let from_env = |names: &[&str]| -> anyhow::Result<Option<usize>> {
+        for n in names {
+            if let Ok(v) = std::env::var(n) {
+                return Ok(Some(
+                    v.trim()
+                        .parse()
+                        .with_context(|| format!("${n} = `{v}`: expected a number"))?,
+                ));
+            }
+        }
+        Ok(None)
+    };
+    let world = match args.world_size {
+        Some(w) => w,
+        None => {
+            from_env(&["WMUNIT_WORLD_SIZE", "SLURM_NTASKS", "WORLD_SIZE"])?.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--master without --world-size (or $WMUNIT_WORLD_SIZE, $SLURM_NTASKS)"
+                )
+            })?
+        }
+    };
+    let rank = match args.rank {
+        Some(r) => r,
+        None => from_env(&["WMUNIT_RANK", "SLURM_PROCID", "RANK"])?.ok_or_else(|| {
+            anyhow::anyhow!("--master without --rank (or $WMUNIT_RANK, $SLURM_PROCID)")
+        })?,
+    };
+    if world == 0 || rank >= world {
+        bail!("--rank {rank} of --world-size {world}: expected 0 <= rank < world size");
+    }
+    if args.batch < world {
+        bail!(
+            "--batch {} is the global batch: it must give each of the {world} ranks a sample",
+            args.batch
+        );
+    }
     if !(args.join_timeout_s.is_finite() && args.join_timeout_s > 0.0) {
         bail!("--join-timeout-s must be a positive number of seconds");
     }
@@ -880,23 +913,17 @@ fn join_ranks(args: &WmArgs, config: &WmConfig) -> anyhow::Result<Box<dyn Collec
     let hash = agreed.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
     });
-    eprintln!(
-        "rank {} of {}: joining through {master}",
-        args.rank, args.world_size
-    );
-    let rank = TcpRank::join(
-        args.world_size,
-        args.rank,
+    eprintln!("rank {rank} of {world}: joining through {master}");
+    let joined = TcpRank::join(
+        world,
+        rank,
         master,
         hash,
         std::time::Duration::from_secs_f64(args.join_timeout_s),
     )
     .map_err(anyhow::Error::msg)?;
-    eprintln!(
-        "rank {} of {}: every rank joined",
-        args.rank, args.world_size
-    );
-    Ok(Box::new(rank))
+    eprintln!("rank {rank} of {world}: every rank joined");
+    Ok(Box::new(joined))
 }
 
 fn save(

@@ -7,7 +7,7 @@
 //! of the TCP star for everyone), so replicas that apply them stay identical.
 
 use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::net::{TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::{Arc, Barrier, Mutex};
 use std::time::{Duration, Instant};
 
@@ -173,23 +173,35 @@ impl TcpRank {
                 "rank {rank} of a world of {world}: expected 0 <= rank < world"
             )));
         }
-        let addr: SocketAddr = master.to_socket_addrs()?.next().ok_or_else(|| {
-            CollectiveError::Setup(format!("master `{master}` resolves to nothing"))
-        })?;
         let deadline = Instant::now() + timeout;
         if rank == 0 {
-            let listener = TcpListener::bind(addr)?;
+            // Rank 0 listens on every interface at the master's port: the master's name may not
+            // resolve yet where it runs (a pod whose DNS record comes with it).
+            let port = master
+                .rsplit_once(':')
+                .and_then(|(_, p)| p.parse::<u16>().ok())
+                .ok_or_else(|| {
+                    CollectiveError::Setup(format!("master `{master}`: expected host:port"))
+                })?;
+            let listener = TcpListener::bind(("0.0.0.0", port))?;
             Self::accept(listener, world, config, deadline)
         } else {
             let mut s = loop {
-                match TcpStream::connect_timeout(&addr, Duration::from_secs(1)) {
+                let attempt = master.to_socket_addrs().and_then(|mut a| {
+                    a.next().ok_or_else(|| {
+                        std::io::Error::new(std::io::ErrorKind::NotFound, "resolves to nothing")
+                    })
+                });
+                match attempt
+                    .and_then(|addr| TcpStream::connect_timeout(&addr, Duration::from_secs(1)))
+                {
                     Ok(s) => break s,
                     Err(e) if Instant::now() >= deadline => {
                         return Err(CollectiveError::Setup(format!(
-                            "rank {rank}: cannot reach the master {addr}: {e}"
+                            "rank {rank}: cannot reach the master {master}: {e}"
                         )));
                     }
-                    Err(_) => std::thread::sleep(Duration::from_millis(100)),
+                    Err(_) => std::thread::sleep(Duration::from_millis(200)),
                 }
             };
             s.set_nodelay(true)?;
