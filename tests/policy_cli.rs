@@ -131,6 +131,34 @@ fn policies_run_in_a_world_model_in_process_and_through_a_server() {
         ["--checkpoint", ckpt.to_str().unwrap()],
         &dir.join("local.json"),
     );
+    // A picture per policy: per episode, the simulator's row above the world model's, each the
+    // first frame and every chunk's last.
+    let strips = dir.join("strips");
+    let out = dir.join("strips.json");
+    let with_strips = [
+        "wmunit",
+        "eval",
+        "policy",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--chunks",
+        "2",
+        "--steps",
+        "1",
+        "--policy",
+        "lazy",
+        "--out",
+        out.to_str().unwrap(),
+        "--strips",
+        strips.to_str().unwrap(),
+    ];
+    assert_eq!(wmunit_cli::main_with_args(with_strips), ExitCode::SUCCESS);
+    let png = image::open(strips.join("lazy.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (3 * (32 + 2), 2 * 2 * (32 + 2)));
     // Through the server: 4 episodes in groups of its 3 sessions.
     let remote = run(["--server", &s.url], &dir.join("remote.json"));
     for r in [&local, &remote] {

@@ -68,6 +68,12 @@ pub struct PolicyEvalArgs {
     /// Report file (JSON); printed to stdout when absent.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also write one PNG per policy here: for each of the first --strip-episodes episodes, the
+    /// simulator's frame at the start and at the end of every chunk above the world model's.
+    #[arg(long)]
+    strips: Option<PathBuf>,
+    #[arg(long, default_value_t = 4)]
+    strip_episodes: usize,
     /// Compute device for `--checkpoint`.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -248,12 +254,14 @@ pub fn judge(start: &Start, first: &Frame, last: &Frame, last_state: &[f32]) -> 
 }
 
 /// One episode's outcome.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Outcome {
     found: bool,
     detected: bool,
     /// The true outcome (simulator only).
     truth: Option<bool>,
+    /// The first frame and the last frame of every chunk.
+    frames: Vec<Frame>,
 }
 
 /// Runs policy `name` in the simulator from every start.
@@ -269,15 +277,18 @@ fn in_simulator(
         .map(|s| {
             let mut policy = s.policy(name, seed)?;
             let mut sim = s.sim();
+            let mut frames = vec![s.frame.clone()];
             for _ in 0..chunks {
                 let actions = policy.act(sim.frame(), sim.state(), horizon);
                 sim.step(&actions);
+                frames.push(sim.frame().clone());
             }
             let (found, detected) = judge(s, &s.frame, sim.frame(), sim.state());
             Ok(Outcome {
                 found,
                 detected,
                 truth: Some(sim.success()),
+                frames,
             })
         })
         .collect()
@@ -312,6 +323,7 @@ fn in_world_model(
         let mut sessions = generator.sessions(specs)?;
         let mut frames: Vec<Frame> = batch.iter().map(|s| s.frame.clone()).collect();
         let mut states: Vec<Vec<f32>> = batch.iter().map(|s| s.state.clone()).collect();
+        let mut kept: Vec<Vec<Frame>> = frames.iter().map(|f| vec![f.clone()]).collect();
         for _ in 0..args.chunks {
             let actions: Vec<Vec<f32>> = policies
                 .iter_mut()
@@ -328,15 +340,17 @@ fn in_world_model(
                     .ok_or_else(|| anyhow::anyhow!("a chunk came back without frames"))?;
                 // The body's state after the chunk: its last action (the next state).
                 states[i] = a[a.len() - dim..].to_vec();
+                kept[i].push(frames[i].clone());
             }
         }
         sessions.close()?;
-        for ((s, f), st) in batch.iter().zip(&frames).zip(&states) {
+        for (((s, f), st), kept) in batch.iter().zip(&frames).zip(&states).zip(kept) {
             let (found, detected) = judge(s, &s.frame, f, st);
             out.push(Outcome {
                 found,
                 detected,
                 truth: None,
+                frames: kept,
             });
         }
     }
@@ -411,6 +425,14 @@ pub fn run(args: PolicyEvalArgs) -> anyhow::Result<()> {
             Some(g) => Some(in_world_model(g, &starts, name, &args, horizon)?),
             None => None,
         };
+        if let Some(dir) = &args.strips {
+            write_strip(
+                &dir.join(format!("{name}.png")),
+                &sim,
+                wm.as_deref(),
+                args.strip_episodes,
+            )?;
+        }
         let agree = sim.iter().filter(|o| Some(o.detected) == o.truth).count();
         let row = PolicyRow {
             policy: name.clone(),
@@ -454,6 +476,51 @@ pub fn run(args: PolicyEvalArgs) -> anyhow::Result<()> {
         None => print!("{json}"),
     }
     Ok(())
+}
+
+/// One PNG: per episode, the simulator's chunk-end frames above the world model's.
+fn write_strip(
+    path: &Path,
+    sim: &[Outcome],
+    wm: Option<&[Outcome]>,
+    episodes: usize,
+) -> anyhow::Result<()> {
+    let Some(first) = sim.first().and_then(|o| o.frames.first()) else {
+        return Ok(());
+    };
+    let (w, h) = first.dimensions();
+    let cols = sim[0].frames.len() as u32;
+    let per = if wm.is_some() { 2 } else { 1 };
+    let n = episodes.min(sim.len()) as u32;
+    let gap = 2;
+    let mut strip = Frame::from_pixel(
+        cols * (w + gap),
+        n * per * (h + gap),
+        image::Rgb([255, 255, 255]),
+    );
+    for e in 0..n as usize {
+        let rows = std::iter::once(&sim[e]).chain(wm.and_then(|w| w.get(e)));
+        for (r, o) in rows.enumerate() {
+            let y = (e as u32 * per + r as u32) * (h + gap);
+            for (c, f) in o.frames.iter().enumerate() {
+                image::imageops::replace(
+                    &mut strip,
+                    f,
+                    i64::from(c as u32 * (w + gap)),
+                    i64::from(y),
+                );
+            }
+        }
+    }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut bytes = Vec::new();
+    strip.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )?;
+    crate::write_atomic(path, &bytes)
 }
 
 /// Spearman's ρ and the mean absolute difference between the world model's and the simulator's
