@@ -498,8 +498,8 @@ fn write_strip(
         n * per * (h + gap),
         image::Rgb([255, 255, 255]),
     );
-    for e in 0..n as usize {
-        let rows = std::iter::once(&sim[e]).chain(wm.and_then(|w| w.get(e)));
+    for (e, s) in sim.iter().take(n as usize).enumerate() {
+        let rows = std::iter::once(s).chain(wm.and_then(|w| w.get(e)));
         for (r, o) in rows.enumerate() {
             let y = (e as u32 * per + r as u32) * (h + gap);
             for (c, f) in o.frames.iter().enumerate() {

@@ -21,6 +21,8 @@ use wmunit_model::unit::train::{ScenarioLosses, multi_scenario_losses};
 use wmunit_model::unit::{Presence, TokenizerInput, UnitConfig, UnitTokenizer};
 use wmunit_video::Frame;
 
+// Parsed once per process: the size of the largest variant's arguments does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 pub enum TrainCommand {
     /// Train the UniT tokenizer (cross-reconstruction over vision and action).
