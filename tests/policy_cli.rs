@@ -158,7 +158,10 @@ fn policies_run_in_a_world_model_in_process_and_through_a_server() {
     ];
     assert_eq!(wmunit_cli::main_with_args(with_strips), ExitCode::SUCCESS);
     let png = image::open(strips.join("lazy.png")).unwrap();
-    assert_eq!((png.width(), png.height()), (3 * (32 + 2), 2 * 2 * (32 + 2)));
+    assert_eq!(
+        (png.width(), png.height()),
+        (3 * (32 + 2), 2 * 2 * (32 + 2))
+    );
     // Through the server: 4 episodes in groups of its 3 sessions.
     let remote = run(["--server", &s.url], &dir.join("remote.json"));
     for r in [&local, &remote] {

@@ -167,3 +167,132 @@ fn two_ranks_train_like_one_process() {
         assert_ne!(train(&p("bad"), "1", extra), ExitCode::SUCCESS, "{extra:?}");
     }
 }
+
+/// Every `*dropout*` number of a JSON config set to 0.
+fn without_dropout(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m.iter_mut() {
+                if k.contains("dropout") && x.is_number() {
+                    *x = serde_json::json!(0.0);
+                } else {
+                    without_dropout(x);
+                }
+            }
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(without_dropout),
+        _ => {}
+    }
+}
+
+#[test]
+fn two_ranks_train_the_tokenizer_like_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let generate = [
+        "data",
+        "gen",
+        "--out",
+        &p("human"),
+        "--embodiment",
+        "human",
+        "--episodes",
+        "2",
+        "--seed",
+        "4",
+    ];
+    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    let data = p("human");
+    let train = |out: &str, steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "tokenizer",
+            "--data",
+            &data,
+            "--out",
+            out,
+            "--steps",
+            steps,
+            "--batch",
+            "4",
+            "--seed",
+            "1",
+            "--log-every",
+            "1",
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    // Dropout draws differ between processes; without it the two runs must agree.
+    assert_eq!(train(&p("probe"), "1", &[]), ExitCode::SUCCESS);
+    let mut cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("probe/config.json")).unwrap(),
+    )
+    .unwrap();
+    without_dropout(&mut cfg);
+    std::fs::write(dir.path().join("cfg.json"), cfg.to_string()).unwrap();
+    let base = p("base");
+    assert_eq!(
+        train(&base, "1", &["--config", &p("cfg.json")]),
+        ExitCode::SUCCESS
+    );
+    for d in ["single", "dp"] {
+        common::copy_dir(
+            dir.path().join("base").as_path(),
+            dir.path().join(d).as_path(),
+        );
+    }
+    assert_eq!(train(&p("single"), "3", &["--resume"]), ExitCode::SUCCESS);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let master = format!("127.0.0.1:{port}");
+    let dp = p("dp");
+    let codes: Vec<ExitCode> = std::thread::scope(|s| {
+        let handles: Vec<_> = ["0", "1"]
+            .into_iter()
+            .map(|rank| {
+                let (dp, master, train) = (&dp, &master, &train);
+                s.spawn(move || {
+                    train(
+                        dp,
+                        "3",
+                        &[
+                            "--resume",
+                            "--world-size",
+                            "2",
+                            "--rank",
+                            rank,
+                            "--master",
+                            master,
+                        ],
+                    )
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(codes, vec![ExitCode::SUCCESS; 2]);
+    let file = |d: &str| dir.path().join(d).join("model.safetensors");
+    let (a, b) = (weights(&file("dp")), weights(&file("single")));
+    assert_eq!(a.len(), b.len());
+    let mut worst = 0.0f64;
+    let mut changed = false;
+    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        let scale = vb.iter().map(|v| f64::from(v.abs())).sum::<f64>() / vb.len().max(1) as f64;
+        for (x, y) in va.iter().zip(vb) {
+            worst = worst.max(f64::from((x - y).abs()) / (f64::from(y.abs()) + scale + 1e-12));
+        }
+    }
+    for ((_, vb), (_, v0)) in b.iter().zip(&weights(&file("base"))) {
+        changed |= vb != v0;
+    }
+    eprintln!(
+        "tokenizer, data-parallel vs single process: largest relative difference {worst:.2e}"
+    );
+    assert!(worst < 1e-3, "{worst}");
+    assert!(changed, "two more steps changed nothing");
+}

@@ -23,6 +23,7 @@ mod interact;
 mod object_position;
 mod policy;
 mod policy_eval;
+mod ranks;
 mod remote;
 mod resume;
 mod rollout;

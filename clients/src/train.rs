@@ -14,6 +14,7 @@ use clap::{Args, Subcommand};
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, WindowConfig};
+use wmunit_model::distributed::{all_reduce_gradients, all_reduce_mean, check_identical};
 use wmunit_model::unit::alexnet::AlexNet;
 use wmunit_model::unit::backbone::VisualBackbone;
 use wmunit_model::unit::codebook_usage::CodebookUsage;
@@ -70,6 +71,9 @@ pub struct TokenizerArgs {
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Data-parallel training over several processes or machines.
+    #[command(flatten)]
+    pub ranks: crate::ranks::RankArgs,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -224,6 +228,8 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             serde_json::from_str(&std::fs::read_to_string(args.out.join(STATE_FILE))?)?;
         (m, state.step)
     } else {
+        // Seeded, so every rank of a data-parallel run (and every rerun) starts the same.
+        device.seed(args.seed);
         (
             UnitTokenizer::init(&config, backbone.feature_dim(), num_patches, &device)?,
             0,
@@ -240,6 +246,21 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             restored.describe()
         );
     }
+    let agreed = format!(
+        "{}|{}|{}|{}|{}|{:?}|{}|{}",
+        serde_json::to_string(&config)?,
+        args.batch,
+        args.seed,
+        args.steps,
+        args.lr,
+        args.data,
+        args.resume,
+        args.action_only
+    );
+    let collective = args.ranks.join(args.batch, &agreed)?;
+    let collective = &*collective;
+    check_identical(&model, collective).map_err(anyhow::Error::msg)?;
+    let lead = collective.rank() == 0;
     let window = WindowConfig::default();
     let started = Instant::now();
     let first = step;
@@ -255,6 +276,14 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             let ep = &s.episodes[rng.below(s.episodes.len())];
             windows.push(ep.window(&s.norm, rng.below(ep.len()), window)?);
         }
+        // Data-parallel: this rank's share of the batch drawn whole above (the same everywhere).
+        let (world, rank) = (collective.world_size(), collective.rank());
+        let windows: Vec<_> = windows
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| i % world == rank)
+            .map(|(_, w)| w)
+            .collect();
         let b = windows.len();
         let feats = |pick: &dyn Fn(&wmunit_data::Window) -> &Frame| -> Tensor<3> {
             let frames: Vec<&Frame> = windows.iter().map(pick).collect();
@@ -317,18 +346,30 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         usage.add(losses.all.indices.clone())?;
         let total = losses.all.total.clone();
         let grads = GradientsParams::from_grads(total.backward(), &model);
+        let (grads, _) = all_reduce_gradients(&model, grads, b, collective)?;
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
         step += 1;
-        if step % args.log_every == 0 || step == end {
-            let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
+        let log = step % args.log_every == 0 || step == end;
+        // The logged losses are the global batch's (every rank takes part in the reduce).
+        let global = |t: &Tensor<1>| -> anyhow::Result<f32> {
+            let v = f64::from(t.clone().into_scalar::<f32>());
+            Ok(all_reduce_mean(v, b, collective)? as f32)
+        };
+        let logged = if log {
+            Some([
+                global(&losses.all.total)?,
+                global(&losses.all.vision)?,
+                global(&losses.all.action)?,
+                global(&losses.all.vq)?,
+            ])
+        } else {
+            None
+        };
+        if let (true, Some([loss, vision, action, vq])) = (lead, logged) {
             let rate = (step - first) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
-                "step {step}/{}  loss {:.4}  vision {:.4}  action {:.4}  vq {:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s",
+                "step {step}/{}  loss {loss:.4}  vision {vision:.4}  action {action:.4}  vq {vq:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s",
                 args.steps,
-                scalar(&losses.all.total),
-                scalar(&losses.all.vision),
-                scalar(&losses.all.action),
-                scalar(&losses.all.vq),
                 losses.action_only.0,
                 losses.action_only.1,
                 usage.summary(),
@@ -336,7 +377,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             );
             usage.reset();
         }
-        if step % args.save_every == 0 || step == end {
+        if lead && (step % args.save_every == 0 || step == end) {
             // Resume files first: train_state.json, written last, names a step they hold.
             crate::resume::save(&args.out, &model, &optim)?;
             save(
@@ -351,6 +392,8 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             )?;
         }
     }
-    println!("trained {} to step {step}", args.out.display());
+    if lead {
+        println!("trained {} to step {step}", args.out.display());
+    }
     Ok(())
 }

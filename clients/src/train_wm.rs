@@ -32,8 +32,7 @@ use wmunit_model::wm::{
 
 use crate::resume;
 use wmunit_model::distributed::{
-    Collective, Single, TcpRank, all_reduce_gradients, all_reduce_mean, check_identical, rows_of,
-    select,
+    all_reduce_gradients, all_reduce_mean, check_identical, rows_of, select,
 };
 
 #[derive(Args)]
@@ -130,22 +129,9 @@ pub struct WmArgs {
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Data-parallel training: how many ranks (processes, typically one per machine) run this
-    /// same command, each with its own --rank; --batch is the global batch, split across them.
-    /// With --master and no --world-size: $WMUNIT_WORLD_SIZE, $SLURM_NTASKS or $WORLD_SIZE.
-    #[arg(long)]
-    world_size: Option<usize>,
-    /// This process's rank, 0 to --world-size − 1. Rank 0 listens on --master's port, saves the
-    /// checkpoints, evaluates and logs; the others only compute. With --master and no --rank:
-    /// $WMUNIT_RANK, $SLURM_PROCID or $RANK.
-    #[arg(long)]
-    rank: Option<usize>,
-    /// `host:port` of rank 0, where the other ranks connect (rank 0 listens on the port).
-    #[arg(long)]
-    master: Option<String>,
-    /// Seconds to wait for every rank to join.
-    #[arg(long, default_value_t = 600.0)]
-    join_timeout_s: f64,
+    /// Data-parallel training over several processes or machines.
+    #[command(flatten)]
+    pub ranks: crate::ranks::RankArgs,
 }
 
 const STATE_FILE: &str = "train_state.json";
@@ -647,7 +633,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         ema = ema_update(ema, &model.valid(), 0.0);
     }
     assemble(ema.clone())?;
-    let collective = join_ranks(&args, &config)?;
+    // What every rank must agree on.
+    let agreed = format!(
+        "{}|{}|{}|{}|{}|{:?}|{:?}|{}",
+        serde_json::to_string(&config)?,
+        args.batch,
+        args.seed,
+        args.steps,
+        args.lr,
+        args.data,
+        args.init,
+        args.resume
+    );
+    let collective = args.ranks.join(args.batch, &agreed)?;
     let collective = &*collective;
     check_identical(&model, collective).map_err(anyhow::Error::msg)?;
     let lead = collective.rank() == 0;
@@ -840,90 +838,6 @@ fn shard5(t: Tensor<5>, rows: &[usize]) -> Tensor<5> {
         0,
         Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(idx, [n]), &device),
     )
-}
-
-/// The data-parallel group of this run: alone with --world-size 1, else over TCP through
-/// --master, refusing ranks whose model, batch, seed, schedule or data differ.
-fn join_ranks(args: &WmArgs, config: &WmConfig) -> anyhow::Result<Box<dyn Collective>> {
-    let Some(master) = &args.master else {
-        match (args.world_size, args.rank) {
-            (None | Some(1), None | Some(0)) => return Ok(Box::new(Single)),
-            (Some(w), _) if w > 1 => {
-                bail!("--world-size {w} needs --master host:port (where rank 0 listens)")
-            }
-            (_, r) => bail!(
-                "--rank {} without --master and --world-size",
-                r.unwrap_or(0)
-            ),
-        }
-    };
-    // Launchers set these per process (srun, torchrun-like tools); the flags take precedence.
-    let from_env = |names: &[&str]| -> anyhow::Result<Option<usize>> {
-        for n in names {
-            if let Ok(v) = std::env::var(n) {
-                return Ok(Some(
-                    v.trim()
-                        .parse()
-                        .with_context(|| format!("${n} = `{v}`: expected a number"))?,
-                ));
-            }
-        }
-        Ok(None)
-    };
-    let world = match args.world_size {
-        Some(w) => w,
-        None => {
-            from_env(&["WMUNIT_WORLD_SIZE", "SLURM_NTASKS", "WORLD_SIZE"])?.ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--master without --world-size (or $WMUNIT_WORLD_SIZE, $SLURM_NTASKS)"
-                )
-            })?
-        }
-    };
-    let rank = match args.rank {
-        Some(r) => r,
-        None => from_env(&["WMUNIT_RANK", "SLURM_PROCID", "RANK"])?.ok_or_else(|| {
-            anyhow::anyhow!("--master without --rank (or $WMUNIT_RANK, $SLURM_PROCID)")
-        })?,
-    };
-    if world == 0 || rank >= world {
-        bail!("--rank {rank} of --world-size {world}: expected 0 <= rank < world size");
-    }
-    if args.batch < world {
-        bail!(
-            "--batch {} is the global batch: it must give each of the {world} ranks a sample",
-            args.batch
-        );
-    }
-    if !(args.join_timeout_s.is_finite() && args.join_timeout_s > 0.0) {
-        bail!("--join-timeout-s must be a positive number of seconds");
-    }
-    // What every rank must agree on, hashed (FNV-1a).
-    let agreed = format!(
-        "{}|{}|{}|{}|{}|{:?}|{:?}|{}",
-        serde_json::to_string(config)?,
-        args.batch,
-        args.seed,
-        args.steps,
-        args.lr,
-        args.data,
-        args.init,
-        args.resume
-    );
-    let hash = agreed.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-    });
-    eprintln!("rank {rank} of {world}: joining through {master}");
-    let joined = TcpRank::join(
-        world,
-        rank,
-        master,
-        hash,
-        std::time::Duration::from_secs_f64(args.join_timeout_s),
-    )
-    .map_err(anyhow::Error::msg)?;
-    eprintln!("rank {rank} of {world}: every rank joined");
-    Ok(Box::new(joined))
 }
 
 fn save(
