@@ -156,6 +156,15 @@ fn the_deployments_serve_line_answers_probes_rollouts_and_scrapes() {
         value("wmunit_queue_depth", None),
         prometheus_parse::Value::Gauge(v) if v == 0.0
     ));
+    // Interact sessions are counted the same way (none opened here).
+    assert!(matches!(
+        value("wmunit_sessions_open", None),
+        prometheus_parse::Value::Gauge(v) if v == 0.0
+    ));
+    assert!(matches!(
+        value("wmunit_sessions_finished_total", Some(("outcome", "timed_out"))),
+        prometheus_parse::Value::Counter(v) | prometheus_parse::Value::Untyped(v) if v == 0.0
+    ));
     match value("wmunit_chunk_step_seconds", None) {
         prometheus_parse::Value::Histogram(buckets) => {
             let last = buckets.last().unwrap();
