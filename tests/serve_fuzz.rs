@@ -45,6 +45,23 @@ impl Rng {
     }
 }
 
+/// One to five random byte edits of an encoding: a bit flipped, a byte dropped or one inserted.
+fn flip_drop_insert(rng: &mut Rng, b: &mut Vec<u8>) {
+    for _ in 0..=rng.below(4) {
+        if b.is_empty() {
+            return;
+        }
+        let i = rng.below(b.len() as u64) as usize;
+        match rng.below(3) {
+            0 => b[i] ^= 1 << rng.below(8),
+            1 => {
+                b.remove(i);
+            }
+            _ => b.insert(i, rng.next() as u8),
+        }
+    }
+}
+
 fn tiny_info() -> (EngineInfo, tempfile::TempDir) {
     use wmunit_model::wm::{CondMode, WorldModel, tiny::write_tiny_checkpoint};
     let dir = tempfile::tempdir().unwrap();
@@ -202,16 +219,7 @@ fn decoding_and_validation_never_panic_and_always_name_the_field() {
             // A valid encoding with flipped, dropped or inserted bytes.
             1 => {
                 let mut b = encoded.clone();
-                for _ in 0..=rng.below(4) {
-                    let i = rng.below(b.len() as u64) as usize;
-                    match rng.below(3) {
-                        0 => b[i] ^= 1 << rng.below(8),
-                        1 => {
-                            b.remove(i);
-                        }
-                        _ => b.insert(i, rng.next() as u8),
-                    }
-                }
+                flip_drop_insert(&mut rng, &mut b);
                 if rng.chance(0.2) {
                     let cut = rng.below(b.len() as u64) as usize;
                     b.truncate(cut);
@@ -392,16 +400,7 @@ fn session_messages_never_panic_and_always_name_the_field() {
             0 => (0..rng.below(200)).map(|_| rng.next() as u8).collect(),
             1 => {
                 let mut b = encoded[rng.below(2) as usize].clone();
-                for _ in 0..=rng.below(4) {
-                    let i = rng.below(b.len() as u64) as usize;
-                    match rng.below(3) {
-                        0 => b[i] ^= 1 << rng.below(8),
-                        1 => {
-                            b.remove(i);
-                        }
-                        _ => b.insert(i, rng.next() as u8),
-                    }
-                }
+                flip_drop_insert(&mut rng, &mut b);
                 b
             }
             _ => {

@@ -304,3 +304,24 @@ fn a_session_past_its_deadline_ends_with_deadline_exceeded() {
         m.sessions_open == 0 && m.sessions_timed_out == 1
     });
 }
+
+#[test]
+fn a_session_that_never_opens_is_refused_after_the_idle_time() {
+    let s = TestServer::start(config(2, Duration::from_millis(300)));
+    let mut c = s.client();
+    let e = s.rt.block_on(async {
+        let (tx, rx) = tokio::sync::mpsc::channel::<pb::InteractRequest>(1);
+        let r = c
+            .interact(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await;
+        drop(tx);
+        r.err().unwrap()
+    });
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    assert!(
+        e.message().starts_with("message 0: no `open`"),
+        "{}",
+        e.message()
+    );
+    assert_eq!(s.metrics().sessions_timed_out, 1);
+}

@@ -26,6 +26,21 @@ fn weights(path: &std::path::Path) -> Vec<(String, Vec<f32>)> {
         .collect()
 }
 
+/// The largest |a − b| / (|b| + mean |b| of its tensor) over two checkpoints' tensors (the
+/// tensor's scale keeps near-zero entries from dominating).
+fn max_relative_difference(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let mut worst = 0.0f64;
+    for ((na, va), (nb, vb)) in a.iter().zip(b) {
+        assert_eq!(na, nb);
+        let scale = vb.iter().map(|v| f64::from(v.abs())).sum::<f64>() / vb.len().max(1) as f64;
+        for (x, y) in va.iter().zip(vb) {
+            worst = worst.max(f64::from((x - y).abs()) / (f64::from(y.abs()) + scale + 1e-12));
+        }
+    }
+    worst
+}
+
 #[test]
 fn two_ranks_train_like_one_process() {
     let dir = tempfile::tempdir().unwrap();
@@ -142,19 +157,13 @@ fn two_ranks_train_like_one_process() {
         weights(&file("single")),
         weights(&file("base")),
     );
-    assert_eq!(a.len(), b.len());
-    let (mut worst, mut moved) = (0.0f64, 0.0f64);
-    for (((na, va), (nb, vb)), (_, v0)) in a.iter().zip(&b).zip(&start) {
-        assert_eq!(na, nb);
-        let scale = vb.iter().map(|v| f64::from(v.abs())).sum::<f64>() / vb.len().max(1) as f64;
-        for ((x, y), z) in va.iter().zip(vb).zip(v0) {
-            worst = worst.max(f64::from((x - y).abs()) / (f64::from(y.abs()) + scale + 1e-12));
-            moved = moved.max(f64::from((y - z).abs()));
-        }
-    }
+    let worst = max_relative_difference(&a, &b);
+    assert!(
+        max_relative_difference(&b, &start) > 0.0,
+        "the three steps changed nothing"
+    );
     eprintln!("data-parallel vs single process: largest relative difference {worst:.2e}");
     assert!(worst < 1e-3, "{worst}");
-    assert!(moved > 0.0, "the three steps changed nothing");
 
     // Refused before training: no --master, a rank outside the world, a global batch smaller
     // than the world.
@@ -277,19 +286,8 @@ fn two_ranks_train_the_tokenizer_like_one_process() {
     assert_eq!(codes, vec![ExitCode::SUCCESS; 2]);
     let file = |d: &str| dir.path().join(d).join("model.safetensors");
     let (a, b) = (weights(&file("dp")), weights(&file("single")));
-    assert_eq!(a.len(), b.len());
-    let mut worst = 0.0f64;
-    let mut changed = false;
-    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
-        assert_eq!(na, nb);
-        let scale = vb.iter().map(|v| f64::from(v.abs())).sum::<f64>() / vb.len().max(1) as f64;
-        for (x, y) in va.iter().zip(vb) {
-            worst = worst.max(f64::from((x - y).abs()) / (f64::from(y.abs()) + scale + 1e-12));
-        }
-    }
-    for ((_, vb), (_, v0)) in b.iter().zip(&weights(&file("base"))) {
-        changed |= vb != v0;
-    }
+    let worst = max_relative_difference(&a, &b);
+    let changed = max_relative_difference(&b, &weights(&file("base"))) > 0.0;
     eprintln!(
         "tokenizer, data-parallel vs single process: largest relative difference {worst:.2e}"
     );

@@ -113,7 +113,8 @@ pub fn run(args: InteractArgs) -> anyhow::Result<()> {
             chunks: 0,
             steps: args.steps,
             guidance: args.guidance,
-            seed: args.seed,
+            // As `wmunit eval policy` seeds this episode's session, so both show the same.
+            seed: args.seed.wrapping_add(start.index as u64),
             raw_frames: true,
         })?;
         let mut session = remote.interact(open).await?;

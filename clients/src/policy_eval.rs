@@ -134,10 +134,14 @@ pub struct PolicyReport {
     pub guidance: Option<f32>,
     pub policies: Vec<PolicyRow>,
     /// Spearman's ρ between the world model's and the simulator's success rates across
-    /// policies (none when either is constant, or with --sim-only).
+    /// policies, both judged from pixels the same way (none when either is constant, or with
+    /// --sim-only).
     pub spearman: Option<f64>,
-    /// Mean over policies of |world-model rate − simulator rate|.
+    /// Mean over policies of |world-model rate − simulator rate|, both judged the same way.
     pub mean_abs_difference: Option<f64>,
+    /// The same against the simulator's true outcomes (the detector's own errors included).
+    pub spearman_vs_true: Option<f64>,
+    pub mean_abs_difference_vs_true: Option<f64>,
     pub seconds: f64,
 }
 
@@ -447,7 +451,8 @@ pub fn run(args: PolicyEvalArgs) -> anyhow::Result<()> {
         print_row(&row);
         rows.push(row);
     }
-    let (spearman, mad) = agreement(&rows);
+    let (spearman, mad) = agreement(&rows, |r| r.simulator_detected.rate);
+    let (spearman_vs_true, mad_vs_true) = agreement(&rows, |r| r.simulator.rate);
     let report = PolicyReport {
         model,
         dataset: args.data.display().to_string(),
@@ -461,13 +466,19 @@ pub fn run(args: PolicyEvalArgs) -> anyhow::Result<()> {
         policies: rows,
         spearman,
         mean_abs_difference: mad,
+        spearman_vs_true,
+        mean_abs_difference_vs_true: mad_vs_true,
         seconds: t.elapsed().as_secs_f64(),
     };
     if let Some(r) = report.spearman {
         eprintln!(
-            "world model vs simulator across {} policies: Spearman ρ {r:.2}, mean |Δ rate| {:.3}",
+            "world model vs simulator across {} policies, both judged from pixels: Spearman ρ {r:.2}, mean |Δ rate| {:.3} (against the true outcomes: ρ {}, {:.3})",
             report.policies.len(),
-            report.mean_abs_difference.unwrap_or(f64::NAN)
+            report.mean_abs_difference.unwrap_or(f64::NAN),
+            report
+                .spearman_vs_true
+                .map_or("-".into(), |r| format!("{r:.2}")),
+            report.mean_abs_difference_vs_true.unwrap_or(f64::NAN)
         );
     }
     let json = serde_json::to_string_pretty(&report)? + "\n";
@@ -524,11 +535,14 @@ fn write_strip(
 }
 
 /// Spearman's ρ and the mean absolute difference between the world model's and the simulator's
-/// rates, when there is a world model.
-fn agreement(rows: &[PolicyRow]) -> (Option<f64>, Option<f64>) {
+/// rates (`simulator` picks which), when there is a world model.
+fn agreement(
+    rows: &[PolicyRow],
+    simulator: impl Fn(&PolicyRow) -> f64,
+) -> (Option<f64>, Option<f64>) {
     let pairs: Vec<(f64, f64)> = rows
         .iter()
-        .filter_map(|r| r.world_model.map(|w| (w.rate, r.simulator.rate)))
+        .filter_map(|r| r.world_model.map(|w| (w.rate, simulator(r))))
         .collect();
     if pairs.is_empty() {
         return (None, None);

@@ -22,8 +22,10 @@ pub struct RankArgs {
     /// `host:port` of rank 0, where the other ranks connect (rank 0 listens on the port).
     #[arg(long)]
     master: Option<String>,
-    /// Seconds to wait for every rank to join.
-    #[arg(long, default_value_t = 600.0)]
+    /// Seconds to wait for every rank to join, and for any rank's part of a step after that (a
+    /// rank silent for longer is taken as lost and the others stop): above rank 0's longest
+    /// pause (its periodic evaluation and checkpoint).
+    #[arg(long, default_value_t = 1800.0)]
     join_timeout_s: f64,
 }
 
@@ -42,6 +44,18 @@ fn from_env(names: &[&str]) -> anyhow::Result<Option<usize>> {
 }
 
 impl RankArgs {
+    /// [`RankArgs::join`], then a check that every rank's `replica` holds the same weights.
+    pub fn join_replicas<M: burn::module::Module>(
+        &self,
+        batch: usize,
+        agreed: &str,
+        replica: &M,
+    ) -> anyhow::Result<Box<dyn Collective>> {
+        let group = self.join(batch, agreed)?;
+        wmunit_model::distributed::check_identical(replica, &*group).map_err(anyhow::Error::msg)?;
+        Ok(group)
+    }
+
     /// The group of this run: alone without --master, else over TCP, refusing ranks whose
     /// `agreed` description (model, batch, seed, schedule, data) differs from rank 0's.
     pub fn join(&self, batch: usize, agreed: &str) -> anyhow::Result<Box<dyn Collective>> {

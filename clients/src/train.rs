@@ -14,7 +14,7 @@ use clap::{Args, Subcommand};
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
 use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, WindowConfig};
-use wmunit_model::distributed::{all_reduce_gradients, all_reduce_mean, check_identical};
+use wmunit_model::distributed::{all_reduce_gradients, all_reduce_mean};
 use wmunit_model::unit::alexnet::AlexNet;
 use wmunit_model::unit::backbone::VisualBackbone;
 use wmunit_model::unit::codebook_usage::CodebookUsage;
@@ -246,20 +246,22 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             restored.describe()
         );
     }
+    // The logged losses are reduced at log steps, so those must agree too.
     let agreed = format!(
-        "{}|{}|{}|{}|{}|{:?}|{}|{}",
+        "{}|{}|{}|{}|{:?}|{}|{}|{:?}|{}|{}",
         serde_json::to_string(&config)?,
         args.batch,
         args.seed,
         args.steps,
+        args.stop_at,
+        args.log_every,
         args.lr,
         args.data,
         args.resume,
         args.action_only
     );
-    let collective = args.ranks.join(args.batch, &agreed)?;
+    let collective = args.ranks.join_replicas(args.batch, &agreed, &model)?;
     let collective = &*collective;
-    check_identical(&model, collective).map_err(anyhow::Error::msg)?;
     let lead = collective.rank() == 0;
     let window = WindowConfig::default();
     let started = Instant::now();
@@ -346,7 +348,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         usage.add(losses.all.indices.clone())?;
         let total = losses.all.total.clone();
         let grads = GradientsParams::from_grads(total.backward(), &model);
-        let (grads, _) = all_reduce_gradients(&model, grads, b, collective)?;
+        let (grads, _) = all_reduce_gradients(&model, grads, b, &plain, collective)?;
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);
         step += 1;
         let log = step % args.log_every == 0 || step == end;
@@ -368,12 +370,17 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         if let (true, Some([loss, vision, action, vq])) = (lead, logged) {
             let rate = (step - first) as f64 / started.elapsed().as_secs_f64();
             eprintln!(
-                "step {step}/{}  loss {loss:.4}  vision {vision:.4}  action {action:.4}  vq {vq:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s",
+                "step {step}/{}  loss {loss:.4}  vision {vision:.4}  action {action:.4}  vq {vq:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s{}",
                 args.steps,
                 losses.action_only.0,
                 losses.action_only.1,
                 usage.summary(),
-                rate
+                rate,
+                if collective.world_size() > 1 {
+                    "  (action-only rows and codes: rank 0's share)"
+                } else {
+                    ""
+                }
             );
             usage.reset();
         }

@@ -31,9 +31,7 @@ use wmunit_model::wm::{
 };
 
 use crate::resume;
-use wmunit_model::distributed::{
-    all_reduce_gradients, all_reduce_mean, check_identical, rows_of, select,
-};
+use wmunit_model::distributed::{all_reduce_gradients, all_reduce_mean, rows_of, select};
 
 #[derive(Args)]
 pub struct WmArgs {
@@ -635,19 +633,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     assemble(ema.clone())?;
     // What every rank must agree on.
     let agreed = format!(
-        "{}|{}|{}|{}|{}|{:?}|{:?}|{}",
+        "{}|{}|{}|{}|{:?}|{}|{:?}|{:?}|{}",
         serde_json::to_string(&config)?,
         args.batch,
         args.seed,
         args.steps,
+        args.stop_at,
         args.lr,
         args.data,
         args.init,
         args.resume
     );
-    let collective = args.ranks.join(args.batch, &agreed)?;
+    let collective = args.ranks.join_replicas(args.batch, &agreed, &model)?;
     let collective = &*collective;
-    check_identical(&model, collective).map_err(anyhow::Error::msg)?;
     let lead = collective.rank() == 0;
     let params = model.num_params();
     eprintln!(
@@ -758,7 +756,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             let value = f64::from(loss.clone().into_scalar::<f32>());
             (GradientsParams::from_grads(loss.backward(), &model), value)
         };
-        let (grads, _) = all_reduce_gradients(&model, grads, rows.len(), collective)?;
+        let (grads, _) = all_reduce_gradients(&model, grads, rows.len(), &plain, collective)?;
         loss_sum += all_reduce_mean(loss, rows.len(), collective)?;
         loss_n += 1;
         model = optim.step(lr_at(step, args.steps, args.lr), model, grads);

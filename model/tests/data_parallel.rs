@@ -130,7 +130,7 @@ impl Batch {
         collective: &dyn Collective,
     ) -> GradientsParams {
         let grads = GradientsParams::from_grads(self.loss(dit, device).backward(), dit);
-        all_reduce_gradients(dit, grads, self.len(), collective)
+        all_reduce_gradients(dit, grads, self.len(), &Device::flex(), collective)
             .unwrap()
             .0
     }

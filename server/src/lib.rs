@@ -142,6 +142,7 @@ pub async fn serve<E: Engine>(
         metrics: metrics.clone(),
         stream_buffer: config.stream_buffer,
         next_id: AtomicU64::new(0),
+        session_idle: config.session_idle_timeout,
     };
     // Dropped (and so stopped) when `serve` returns.
     let _metrics_task = match config.metrics_addr {

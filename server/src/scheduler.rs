@@ -86,8 +86,9 @@ pub enum SessionInput {
     },
     /// It closed its request stream: end the session after the chunks it was given.
     Close { id: u64 },
-    /// Its request stream broke (the client went away).
-    Cancel { id: u64 },
+    /// Its request stream broke: the client went away (its reply stream is gone too), or its
+    /// message could not be read (then `status` says why, and ends the session).
+    Broken { id: u64, status: Status },
     /// It sent a message that failed validation: end the session with `status`.
     Fail { id: u64, status: Status },
 }
@@ -353,6 +354,8 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, EngineError>) -> Result<
 struct Session {
     /// Since when it has waited for its next chunk (`None` while it has one to generate).
     idle_since: Option<Instant>,
+    /// Since when it has had a chunk to make but its client did not read the last ones.
+    blocked_since: Option<Instant>,
     /// The client closed its request stream: end after the chunks it gave.
     closing: bool,
     /// Arrival times of the chunks given and not yet generated, oldest first.
@@ -383,6 +386,8 @@ enum Outcome {
     Cancelled,
     Deadline,
     Idle(Duration),
+    /// A session whose client read none of its replies for this long.
+    Stalled(Duration),
     Failed(Status),
 }
 
@@ -424,6 +429,18 @@ fn finish(
             let status = Status::deadline_exceeded(format!(
                 "no chunk came for {} s after the last reply (the server's session idle \
                  timeout, ModelInfo.session_idle_timeout_s); the session is closed, open a new one",
+                limit.as_secs_f64()
+            ));
+            (Some(status), &metrics.sessions_timed_out)
+        }
+        Outcome::Stalled(limit) => {
+            info!(
+                id,
+                "session's client read nothing for longer than {limit:?}: closed"
+            );
+            let status = Status::deadline_exceeded(format!(
+                "the client read no reply for {} s (the server's session idle timeout, \
+                 ModelInfo.session_idle_timeout_s); the session is closed",
                 limit.as_secs_f64()
             ));
             (Some(status), &metrics.sessions_timed_out)
@@ -596,6 +613,7 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                             tx: job.tx.clone(),
                             session: Some(Session {
                                 idle_since: Some(Instant::now()),
+                                blocked_since: None,
                                 closing: false,
                                 requested: VecDeque::new(),
                             }),
@@ -617,7 +635,7 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
             let id = match &input {
                 SessionInput::Chunk { id, .. }
                 | SessionInput::Close { id }
-                | SessionInput::Cancel { id }
+                | SessionInput::Broken { id, .. }
                 | SessionInput::Fail { id, .. } => *id,
             };
             let Some(a) = active
@@ -634,8 +652,13 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                     ..
                 } => {
                     if phase != Phase::Running {
-                        // Chunks given after the shutdown began are not generated.
-                        None
+                        // A chunk given after the shutdown began is not generated, and the
+                        // session says so (it must not end with OK short of a chunk).
+                        Some(Outcome::Failed(Status::unavailable(format!(
+                            "message {index}: the server is shutting down; the session ended \
+                             after {} chunks, this one was not generated",
+                            a.rollout.chunks_done()
+                        ))))
                     } else if a.rollout.chunks_total() >= config.max_session_chunks {
                         Some(Outcome::Failed(Status::resource_exhausted(format!(
                             "message {index}: the session reached the server's limit of {} chunks \
@@ -661,7 +684,11 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                     }
                     None
                 }
-                SessionInput::Cancel { .. } => Some(Outcome::Cancelled),
+                SessionInput::Broken { status, .. } => Some(if a.tx.is_closed() {
+                    Outcome::Cancelled
+                } else {
+                    Outcome::Failed(status)
+                }),
                 SessionInput::Fail { status, .. } => Some(Outcome::Failed(status)),
             };
             if let Some(outcome) = outcome {
@@ -679,10 +706,18 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                 Some(Outcome::Cancelled)
             } else if a.deadline.is_some_and(|d| now >= d) {
                 Some(Outcome::Deadline)
-            } else if let Some(s) = &a.session
-                && a.rollout.is_done()
-            {
-                if s.closing {
+            } else if let Some(s) = a.session.as_mut() {
+                if !a.rollout.is_done() {
+                    // A client that stops reading keeps its place only as long as an idle one.
+                    if a.tx.capacity() > 1 {
+                        s.blocked_since = None;
+                        None
+                    } else {
+                        let since = *s.blocked_since.get_or_insert(now);
+                        (now.duration_since(since) >= config.session_idle)
+                            .then_some(Outcome::Stalled(config.session_idle))
+                    }
+                } else if s.closing {
                     metrics.count(&metrics.sessions_completed);
                     release_session(shared);
                     debug!(
@@ -731,7 +766,16 @@ fn run<E: Engine>(mut engine: E, shared: &Shared) {
                     .any(|a| !a.rollout.is_done() && a.tx.capacity() <= 1);
                 let wait = if slow_reader { 5 } else { 25 };
                 let q = shared.lock();
-                let _ = shared.wake.wait_timeout(q, Duration::from_millis(wait));
+                // Work that came in during this round is taken at once, not after the wait.
+                let rollouts = active.iter().filter(|a| a.session.is_none()).count();
+                let waiting = q.inputs.is_empty()
+                    && q.sessions_pending.is_empty()
+                    && q.encodes.is_empty()
+                    && (rollouts >= max_batch || q.pending.is_empty())
+                    && q.phase == phase;
+                if waiting {
+                    let _ = shared.wake.wait_timeout(q, Duration::from_millis(wait));
+                }
             }
             continue;
         }
@@ -1278,5 +1322,45 @@ mod tests {
             err[0].as_ref().unwrap_err().code(),
             tonic::Code::Unavailable
         );
+    }
+
+    #[test]
+    fn a_client_that_stops_reading_loses_its_session_after_the_idle_time() {
+        let s = Scheduler::start(
+            FakeEngine::new(Duration::from_millis(1)),
+            session_config(1, 60),
+            Arc::new(Metrics::new()),
+        )
+        .unwrap();
+        let (a, ra) = session(1, 1);
+        s.open_session(a).unwrap();
+        // More chunks than its stream holds, and nobody reads.
+        for k in 0..5 {
+            s.session_input(chunk(1, k + 1));
+        }
+        let t = Instant::now();
+        loop {
+            let (b, _rb) = session(2, 2);
+            if s.open_session(b).is_ok() {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(5),
+                "the place was never freed"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(
+            t.elapsed() >= Duration::from_millis(50),
+            "{:?}",
+            t.elapsed()
+        );
+        let got = collect(ra);
+        let e = got.last().unwrap().as_ref().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert!(e.message().contains("read no reply"), "{}", e.message());
+        assert!(got.iter().filter(|r| r.is_ok()).count() <= 4);
+        s.cancel_all();
+        s.join();
     }
 }

@@ -19,7 +19,7 @@ use crate::convert::{self, Limits};
 use crate::engine::EngineInfo;
 use crate::metrics::Metrics;
 use crate::scheduler::{
-    ChunkResult, Job, Scheduler, SessionInput, SessionJob, SubmitError, stream_channel,
+    ChunkOut, ChunkResult, Job, Scheduler, SessionInput, SessionJob, SubmitError, stream_channel,
 };
 
 pub struct WorldModelService {
@@ -30,6 +30,8 @@ pub struct WorldModelService {
     pub(crate) metrics: Arc<Metrics>,
     pub(crate) stream_buffer: usize,
     pub(crate) next_id: AtomicU64,
+    /// How long a session may wait for a message, also for its opening one.
+    pub(crate) session_idle: Duration,
 }
 
 /// The deadline a client sent in its `grpc-timeout` header, if any.
@@ -49,12 +51,40 @@ pub fn grpc_deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
     now.checked_add(d)
 }
 
+/// A generated chunk as it goes on the wire: its encoded frames, size and timing.
+struct Encoded {
+    frames: Vec<Vec<u8>>,
+    width: u32,
+    height: u32,
+    timing: pb::ChunkTiming,
+}
+
+/// Encodes `chunk`'s frames; the timing counts from `chunk.requested` (the rollout's request, or
+/// the session's chunk message) to now.
+fn encode_chunk(chunk: &ChunkOut, encoding: pb::FrameEncoding) -> Result<Encoded, Status> {
+    let t = Instant::now();
+    let frames = convert::encode_frames(&chunk.frames, encoding).map_err(Status::internal)?;
+    let encode_ms = t.elapsed().as_secs_f64() * 1e3;
+    let (width, height) = chunk.frames.first().map_or((0, 0), |f| f.dimensions());
+    Ok(Encoded {
+        frames,
+        width,
+        height,
+        timing: pb::ChunkTiming {
+            since_request_ms: chunk.requested.elapsed().as_secs_f64() * 1e3,
+            queue_ms: chunk.queue_ms,
+            compute_ms: chunk.compute_ms,
+            encode_ms,
+            batch_size: u32::try_from(chunk.batch_size).unwrap_or(u32::MAX),
+        },
+    })
+}
+
 /// The stream of one rollout: encodes each chunk, records latencies, and turns an early end of
 /// the channel into an error (a stream never ends short with OK).
 pub struct RolloutStream {
     rx: mpsc::Receiver<ChunkResult>,
     encoding: pb::FrameEncoding,
-    received: Instant,
     metrics: Arc<Metrics>,
     sent: usize,
     total: usize,
@@ -71,16 +101,14 @@ impl Stream for RolloutStream {
         match self.rx.poll_recv(cx) {
             Poll::Pending => Poll::Pending,
             Poll::Ready(Some(Ok(chunk))) => {
-                let t = Instant::now();
-                let frames = match convert::encode_frames(&chunk.frames, self.encoding) {
-                    Ok(f) => f,
-                    Err(e) => {
+                let e = match encode_chunk(&chunk, self.encoding) {
+                    Ok(e) => e,
+                    Err(status) => {
                         self.finished = true;
-                        return Poll::Ready(Some(Err(Status::internal(e))));
+                        return Poll::Ready(Some(Err(status)));
                     }
                 };
-                let encode_ms = t.elapsed().as_secs_f64() * 1e3;
-                let since_request_ms = self.received.elapsed().as_secs_f64() * 1e3;
+                let since_request_ms = e.timing.since_request_ms;
                 if self.sent == 0 {
                     self.metrics.first_chunk(since_request_ms);
                 }
@@ -89,21 +117,14 @@ impl Stream for RolloutStream {
                     self.metrics.rollout_done(since_request_ms);
                     self.finished = true;
                 }
-                let (width, height) = chunk.frames.first().map_or((0, 0), |f| f.dimensions());
                 Poll::Ready(Some(Ok(pb::RolloutChunk {
                     index: u32::try_from(chunk.index).unwrap_or(u32::MAX),
                     chunks_total: u32::try_from(chunk.chunks_total).unwrap_or(u32::MAX),
-                    frames,
+                    frames: e.frames,
                     encoding: self.encoding as i32,
-                    height,
-                    width,
-                    timing: Some(pb::ChunkTiming {
-                        since_request_ms,
-                        queue_ms: chunk.queue_ms,
-                        compute_ms: chunk.compute_ms,
-                        encode_ms,
-                        batch_size: u32::try_from(chunk.batch_size).unwrap_or(u32::MAX),
-                    }),
+                    height: e.height,
+                    width: e.width,
+                    timing: Some(e.timing),
                 })))
             }
             Poll::Ready(Some(Err(status))) => {
@@ -148,31 +169,21 @@ impl Stream for SessionStream {
         match self.rx.poll_recv(cx) {
             Poll::Pending => Poll::Pending,
             Poll::Ready(Some(Ok(chunk))) => {
-                let t = Instant::now();
-                let frames = match convert::encode_frames(&chunk.frames, self.encoding) {
-                    Ok(f) => f,
-                    Err(e) => {
+                let e = match encode_chunk(&chunk, self.encoding) {
+                    Ok(e) => e,
+                    Err(status) => {
                         self.finished = true;
-                        return Poll::Ready(Some(Err(Status::internal(e))));
+                        return Poll::Ready(Some(Err(status)));
                     }
                 };
-                let encode_ms = t.elapsed().as_secs_f64() * 1e3;
-                let since_request_ms = chunk.requested.elapsed().as_secs_f64() * 1e3;
-                self.metrics.session_chunk(since_request_ms);
-                let (width, height) = chunk.frames.first().map_or((0, 0), |f| f.dimensions());
+                self.metrics.session_chunk(e.timing.since_request_ms);
                 Poll::Ready(Some(Ok(pb::InteractResponse {
                     index: u32::try_from(chunk.index).unwrap_or(u32::MAX),
-                    frames,
+                    frames: e.frames,
                     encoding: self.encoding as i32,
-                    height,
-                    width,
-                    timing: Some(pb::ChunkTiming {
-                        since_request_ms,
-                        queue_ms: chunk.queue_ms,
-                        compute_ms: chunk.compute_ms,
-                        encode_ms,
-                        batch_size: u32::try_from(chunk.batch_size).unwrap_or(u32::MAX),
-                    }),
+                    height: e.height,
+                    width: e.width,
+                    timing: Some(e.timing),
                 })))
             }
             Poll::Ready(Some(Err(status))) => {
@@ -245,7 +256,13 @@ async fn read_session(
             }
             Err(status) => {
                 debug!(session = id, %status, "the session's request stream broke");
-                SessionInput::Cancel { id }
+                SessionInput::Broken {
+                    id,
+                    status: Status::new(
+                        status.code(),
+                        format!("message {index}: {}", status.message()),
+                    ),
+                }
             }
         };
         let last = !matches!(input, SessionInput::Chunk { .. });
@@ -275,7 +292,16 @@ impl WorldModel for WorldModelService {
             warn!(session = id, "invalid session opening: {e}");
             Status::invalid_argument(e)
         };
-        let open = match inbound.message().await? {
+        let first = tokio::time::timeout(self.session_idle, inbound.message())
+            .await
+            .map_err(|_| {
+                self.metrics.count(&self.metrics.sessions_timed_out);
+                Status::deadline_exceeded(format!(
+                    "message 0: no `open` came within {} s (the server's session idle timeout)",
+                    self.session_idle.as_secs_f64()
+                ))
+            })?;
+        let open = match first? {
             Some(pb::InteractRequest {
                 message: Some(pb::interact_request::Message::Open(open)),
             }) => open,
@@ -376,7 +402,6 @@ impl WorldModel for WorldModelService {
         Ok(Response::new(RolloutStream {
             rx,
             encoding,
-            received,
             metrics: self.metrics.clone(),
             sent: 0,
             total: chunks,

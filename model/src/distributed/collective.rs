@@ -143,9 +143,16 @@ fn write_floats(s: &mut TcpStream, v: &[f32]) -> std::io::Result<()> {
     s.write_all(&bytes)
 }
 
-fn read_floats(s: &mut TcpStream, out: &mut Vec<f32>) -> std::io::Result<()> {
-    let n = read_u64(s)? as usize;
-    let mut bytes = vec![0u8; n * 4];
+/// Reads a buffer that must hold `expected` values (checked before anything is allocated).
+fn read_floats(s: &mut TcpStream, out: &mut Vec<f32>, expected: usize) -> std::io::Result<()> {
+    let n = read_u64(s)?;
+    if n != expected as u64 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("a peer sent {n} values where {expected} were due"),
+        ));
+    }
+    let mut bytes = vec![0u8; expected * 4];
     s.read_exact(&mut bytes)?;
     out.clear();
     out.extend(
@@ -183,18 +190,27 @@ impl TcpRank {
                 .ok_or_else(|| {
                     CollectiveError::Setup(format!("master `{master}`: expected host:port"))
                 })?;
-            let listener = TcpListener::bind(("0.0.0.0", port))?;
-            Self::accept(listener, world, config, deadline)
+            // Both address families where the host has IPv6, IPv4 alone otherwise.
+            let listener = TcpListener::bind(("::", port))
+                .or_else(|_| TcpListener::bind(("0.0.0.0", port)))?;
+            let rank = Self::accept(listener, world, config, deadline)?;
+            rank.set_timeouts(timeout)?;
+            Ok(rank)
         } else {
+            // Every address the name has (IPv6 first, say), each for a second.
+            let connect = || -> std::io::Result<TcpStream> {
+                let mut last =
+                    std::io::Error::new(std::io::ErrorKind::NotFound, "resolves to nothing");
+                for addr in master.to_socket_addrs()? {
+                    match TcpStream::connect_timeout(&addr, Duration::from_secs(1)) {
+                        Ok(s) => return Ok(s),
+                        Err(e) => last = e,
+                    }
+                }
+                Err(last)
+            };
             let mut s = loop {
-                let attempt = master.to_socket_addrs().and_then(|mut a| {
-                    a.next().ok_or_else(|| {
-                        std::io::Error::new(std::io::ErrorKind::NotFound, "resolves to nothing")
-                    })
-                });
-                match attempt
-                    .and_then(|addr| TcpStream::connect_timeout(&addr, Duration::from_secs(1)))
-                {
+                match connect() {
                     Ok(s) => break s,
                     Err(e) if Instant::now() >= deadline => {
                         return Err(CollectiveError::Setup(format!(
@@ -219,11 +235,13 @@ impl TcpRank {
                     what: String::from_utf8_lossy(&why).into_owned(),
                 });
             }
-            Ok(TcpRank {
+            let joined = TcpRank {
                 rank,
                 world,
                 streams: vec![Mutex::new(s)],
-            })
+            };
+            joined.set_timeouts(timeout)?;
+            Ok(joined)
         }
     }
 
@@ -257,14 +275,22 @@ impl TcpRank {
                 }
                 Err(e) => return Err(e.into()),
             };
-            s.set_nonblocking(false)?;
-            s.set_nodelay(true)?;
-            let mut magic = [0u8; 8];
-            s.read_exact(&mut magic)?;
-            if &magic != MAGIC {
-                continue; // not one of ours
-            }
-            let (w, r, c) = (read_u64(&mut s)?, read_u64(&mut s)?, read_u64(&mut s)?);
+            // A connection that is not a rank (a probe, a scanner) must not stop the others.
+            let handshake = |s: &mut TcpStream| -> std::io::Result<Option<(u64, u64, u64)>> {
+                s.set_nonblocking(false)?;
+                s.set_nodelay(true)?;
+                s.set_read_timeout(Some(Duration::from_secs(10)))?;
+                let mut magic = [0u8; 8];
+                s.read_exact(&mut magic)?;
+                if &magic != MAGIC {
+                    return Ok(None);
+                }
+                Ok(Some((read_u64(s)?, read_u64(s)?, read_u64(s)?)))
+            };
+            let (w, r, c) = match handshake(&mut s) {
+                Ok(Some(v)) => v,
+                Ok(None) | Err(_) => continue,
+            };
             let refuse = if w as usize != world {
                 Some(format!("world size {w}, the master's is {world}"))
             } else if r == 0 || r as usize >= world {
@@ -307,6 +333,19 @@ fn lock(m: &Mutex<TcpStream>) -> Result<std::sync::MutexGuard<'_, TcpStream>, Co
         .map_err(|_| CollectiveError::Setup("a reduce panicked".into()))
 }
 
+impl TcpRank {
+    /// After the rendezvous: a rank that sends nothing for `timeout` is taken as lost (a reduce
+    /// waits at most that long for the slowest rank's step).
+    fn set_timeouts(&self, timeout: Duration) -> Result<(), CollectiveError> {
+        for m in &self.streams {
+            let s = lock(m)?;
+            s.set_read_timeout(Some(timeout))?;
+            s.set_write_timeout(Some(timeout))?;
+        }
+        Ok(())
+    }
+}
+
 impl Collective for TcpRank {
     fn world_size(&self) -> usize {
         self.world
@@ -318,13 +357,12 @@ impl Collective for TcpRank {
         if self.rank == 0 {
             let mut incoming = Vec::new();
             for (i, m) in self.streams.iter().enumerate() {
-                read_floats(&mut *lock(m)?, &mut incoming)?;
-                if incoming.len() != buf.len() {
-                    return Err(CollectiveError::Mismatch {
+                read_floats(&mut *lock(m)?, &mut incoming, buf.len()).map_err(|e| {
+                    CollectiveError::Mismatch {
                         rank: i + 1,
-                        what: format!("{} values, rank 0 has {}", incoming.len(), buf.len()),
-                    });
-                }
+                        what: e.to_string(),
+                    }
+                })?;
                 for (b, v) in buf.iter_mut().zip(&incoming) {
                     *b += v;
                 }
@@ -336,13 +374,10 @@ impl Collective for TcpRank {
             let mut s = lock(&self.streams[0])?;
             write_floats(&mut s, buf)?;
             let mut sum = Vec::new();
-            read_floats(&mut s, &mut sum)?;
-            if sum.len() != buf.len() {
-                return Err(CollectiveError::Mismatch {
-                    rank: 0,
-                    what: format!("sent {} values for {}", sum.len(), buf.len()),
-                });
-            }
+            read_floats(&mut s, &mut sum, buf.len()).map_err(|e| CollectiveError::Mismatch {
+                rank: 0,
+                what: e.to_string(),
+            })?;
             buf.copy_from_slice(&sum);
         }
         Ok(())
@@ -408,6 +443,11 @@ mod tests {
                 r.all_reduce_sum(&mut buf).unwrap();
                 buf
             });
+            // Connections that are not ranks (one closes at once, one sends garbage) are
+            // skipped, not fatal.
+            drop(TcpStream::connect(&addr).unwrap());
+            let mut junk = TcpStream::connect(&addr).unwrap();
+            junk.write_all(b"GET / HTTP/1.1\r\n\r\n").unwrap();
             let others: Vec<_> = (1..3)
                 .map(|rank| {
                     let addr = addr.clone();

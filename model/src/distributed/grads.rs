@@ -81,11 +81,13 @@ impl ModuleVisitor for Unpack<'_> {
 
 /// The global-batch gradient from this rank's gradient `grads` of its `samples` samples: every
 /// rank calls it at the same step with the same module layout and gets identical gradients.
-/// Returns them and the global sample count.
+/// `device` is where gradients live (the training device without autodiff), used when this
+/// rank had no sample. Returns them and the global sample count.
 pub fn all_reduce_gradients<M: Module>(
     module: &M,
     mut grads: GradientsParams,
     samples: usize,
+    device: &burn::tensor::Device,
     collective: &dyn Collective,
 ) -> Result<(GradientsParams, usize), CollectiveError> {
     if collective.world_size() == 1 {
@@ -102,10 +104,7 @@ pub fn all_reduce_gradients<M: Module>(
         device: None,
     };
     module.visit(&mut pack);
-    let device = pack
-        .device
-        .take()
-        .unwrap_or_else(burn::tensor::Device::flex);
+    let device = pack.device.take().unwrap_or_else(|| device.clone());
     // [samples, flags..., weighted gradients...]
     let mut buf = Vec::with_capacity(1 + pack.flags.len() + pack.buf.len());
     buf.push(samples as f32);
