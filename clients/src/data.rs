@@ -46,6 +46,16 @@ pub struct GenArgs {
 #[derive(Args)]
 pub struct InspectArgs {
     dataset: PathBuf,
+    /// Also write this episode (by index) as the trainer reads it, into --frames.
+    #[arg(long, requires = "frames")]
+    episode: Option<usize>,
+    /// A new folder for --episode: its frames of one camera as `000000.png`, `000001.png`, …
+    /// and its rows as `rows.json` (one object per row with every non-video column).
+    #[arg(long, requires = "episode")]
+    frames: Option<PathBuf>,
+    /// The camera for --frames (default: the dataset's first video feature).
+    #[arg(long, requires = "episode")]
+    video_key: Option<String>,
 }
 
 pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
@@ -108,8 +118,88 @@ fn generate(args: GenArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Writes episode `index` of `ds` into the new folder `out`: its frames of `video_key` as PNGs
+/// and its rows as `rows.json`; written beside `out` first, then renamed, so `out` is whole or
+/// absent.
+fn write_episode(
+    ds: &LeRobotDataset,
+    index: usize,
+    video_key: Option<&str>,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
+        anyhow::bail!(
+            "--frames {}: the folder exists and is not empty",
+            out.display()
+        );
+    }
+    let key = match video_key {
+        Some(k) => k.to_string(),
+        None => ds
+            .info
+            .video_keys()
+            .next()
+            .map(str::to_string)
+            .with_context(|| format!("{}: the dataset has no video feature", ds.root.display()))?,
+    };
+    let episode = ds
+        .episode(index)
+        .with_context(|| format!("--episode {index}"))?;
+    let frames = ds.frames(&episode, &key)?;
+    let table = ds.episode_table(index)?;
+    let rows: Vec<serde_json::Value> = (0..table.rows())
+        .map(|r| {
+            let mut row = serde_json::Map::new();
+            for (name, column) in &table.columns {
+                let value = match column {
+                    wmunit_data::lerobot::Column::Float { width, list, data } => {
+                        let v = &data[r * width..(r + 1) * width];
+                        if *list {
+                            serde_json::json!(v)
+                        } else {
+                            serde_json::json!(v[0])
+                        }
+                    }
+                    wmunit_data::lerobot::Column::Int(v) => serde_json::json!(v[r]),
+                };
+                row.insert(name.clone(), value);
+            }
+            serde_json::Value::Object(row)
+        })
+        .collect();
+    let name = out
+        .file_name()
+        .with_context(|| format!("--frames {}: not a folder name", out.display()))?
+        .to_string_lossy();
+    let tmp = out.with_file_name(format!(".{name}.partial"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for (i, f) in frames.iter().enumerate() {
+        f.save(tmp.join(format!("{i:06}.png")))
+            .with_context(|| format!("cannot write frame {i}"))?;
+    }
+    std::fs::write(
+        tmp.join("rows.json"),
+        serde_json::to_string_pretty(&rows)? + "\n",
+    )?;
+    if out.exists() {
+        std::fs::remove_dir(out)?;
+    }
+    std::fs::rename(&tmp, out)?;
+    println!(
+        "wrote episode {index}: {} frames of `{key}` and {} rows to {}",
+        frames.len(),
+        rows.len(),
+        out.display()
+    );
+    Ok(())
+}
+
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     let ds = LeRobotDataset::open(&args.dataset)?;
+    if let (Some(index), Some(out)) = (args.episode, &args.frames) {
+        return write_episode(&ds, index, args.video_key.as_deref(), out);
+    }
     let info = &ds.info;
     println!(
         "{} ({}), {} fps",

@@ -140,6 +140,13 @@ impl LeRobotDataset {
             })
     }
 
+    /// One episode's table as stored, every column (after [`LeRobotDataset::episode`]'s checks
+    /// pass, so it is the table the trainer reads).
+    pub fn episode_table(&self, episode: usize) -> Result<Table, DataError> {
+        self.episode(episode)?;
+        Table::read(&self.root.join(self.info.data_file(episode)))
+    }
+
     /// Reads and checks one episode's table.
     pub fn episode(&self, episode: usize) -> Result<Episode, DataError> {
         let meta = self.meta_of(episode)?;
