@@ -7,7 +7,9 @@ use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use wmunit_data::LeRobotDataset;
 use wmunit_data::lerobot::Version;
-use wmunit_data::tabletop::{Config, GenRequest, Kind, Split, write_dataset};
+use wmunit_data::tabletop::{
+    Config, CounterfactualRequest, GenRequest, Kind, Split, write_counterfactual, write_dataset,
+};
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -15,6 +17,25 @@ pub enum DataCommand {
     Gen(GenArgs),
     /// Summarise a LeRobot dataset: features, episodes, tasks, statistics.
     Inspect(InspectArgs),
+    /// Render the other embodiment performing every episode of a tabletop benchmark dataset
+    /// (same scenes, same effector path), as a new dataset.
+    Counterfactual(CounterfactualArgs),
+}
+
+#[derive(Args)]
+pub struct CounterfactualArgs {
+    /// A dataset written by `wmunit data gen` (its `meta/tabletop_episodes.jsonl` holds the scenes).
+    #[arg(long)]
+    from: PathBuf,
+    /// The embodiment to render: `human` or `humanoid` (the other one than `--from`'s).
+    #[arg(long)]
+    to: String,
+    /// New dataset directory (must not exist).
+    #[arg(long)]
+    out: PathBuf,
+    /// LeRobot codebase version to write: v2.0 or v2.1.
+    #[arg(long, default_value = "v2.1")]
+    version: String,
 }
 
 #[derive(Args)]
@@ -62,7 +83,59 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Gen(args) => generate(args),
         DataCommand::Inspect(args) => inspect(args),
+        DataCommand::Counterfactual(args) => counterfactual(args),
     }
+}
+
+fn parse_version(version: &str) -> anyhow::Result<Version> {
+    match version {
+        "v2.0" | "2.0" => Ok(Version::V2_0),
+        "v2.1" | "2.1" => Ok(Version::V2_1),
+        other => anyhow::bail!("--version {other}: expected v2.0 or v2.1"),
+    }
+}
+
+fn episodes_bar(total: usize, prefix: String) -> ProgressBar {
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} {bar:40} {pos}/{len} episodes ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(prefix);
+    bar
+}
+
+fn counterfactual(args: CounterfactualArgs) -> anyhow::Result<()> {
+    let to = Kind::parse(&args.to)
+        .map_err(anyhow::Error::msg)
+        .context("--to")?;
+    let request = CounterfactualRequest {
+        from: args.from.clone(),
+        to,
+        out: args.out.clone(),
+        version: parse_version(&args.version)?,
+    };
+    let total = LeRobotDataset::open(&args.from)
+        .with_context(|| format!("--from {}", args.from.display()))?
+        .len();
+    let bar = episodes_bar(total, format!("{} counterfactual", to.name()));
+    let report = write_counterfactual(&request, |n| bar.set_position(n as u64))
+        .with_context(|| format!("--from {}", args.from.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {}: {} episodes of the {} embodiment replaying {}, {} frames, task done {:.1}%, \
+         {:.1} s",
+        args.out.display(),
+        report.episodes,
+        to.name(),
+        args.from.display(),
+        report.frames,
+        100.0 * report.success_rate,
+        report.seconds
+    );
+    Ok(())
 }
 
 fn generate(args: GenArgs) -> anyhow::Result<()> {
@@ -72,11 +145,7 @@ fn generate(args: GenArgs) -> anyhow::Result<()> {
     let split = Split::parse(&args.split)
         .map_err(anyhow::Error::msg)
         .context("--split")?;
-    let version = match args.version.as_str() {
-        "v2.0" | "2.0" => Version::V2_0,
-        "v2.1" | "2.1" => Version::V2_1,
-        other => anyhow::bail!("--version {other}: expected v2.0 or v2.1"),
-    };
+    let version = parse_version(&args.version)?;
     if !(args.fps.is_finite() && args.fps > 0.0) {
         anyhow::bail!("--fps {}: expected a positive number", args.fps);
     }
@@ -96,14 +165,7 @@ fn generate(args: GenArgs) -> anyhow::Result<()> {
         config,
         version,
     };
-    let bar = ProgressBar::new(args.episodes as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix} {bar:40} {pos}/{len} episodes ({per_sec}, eta {eta})",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix(format!("{} {}", kind.name(), split.name()));
+    let bar = episodes_bar(args.episodes, format!("{} {}", kind.name(), split.name()));
     let report = write_dataset(&request, |n| bar.set_position(n as u64))?;
     bar.finish_and_clear();
     println!(

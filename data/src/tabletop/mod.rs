@@ -22,7 +22,8 @@ mod split;
 
 pub use agent::{Agent, Kind};
 pub use dataset::{
-    EpisodeRecord, GenReport, GenRequest, SCENES_FILE, VIDEO_KEY, read_records, write_dataset,
+    CounterfactualRequest, EpisodeRecord, GenReport, GenRequest, SCENES_FILE, VIDEO_KEY,
+    read_records, write_counterfactual, write_dataset,
 };
 pub use generate::{
     Config, Episode, Trajectory, agent_for, counterfactual, episode_rng, generate, record,
