@@ -83,12 +83,11 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(train(&["--resume", "--seed", "1"]), ExitCode::FAILURE);
 
     // Reconstruct a video of the checkpoint's size: 9 frames = 1 + 2 groups of 4.
-    let episode = read_video(
-        &dir.path()
-            .join("humanoid/videos/chunk-000/observation.images.top/episode_000000.mp4"),
-    )
-    .unwrap();
-    let nine = Video::new(episode.frames()[..9].to_vec(), 10.0).unwrap();
+    let ds = wmunit_data::lerobot::LeRobotDataset::open(&dir.path().join("humanoid")).unwrap();
+    let frames = ds
+        .frames(&ds.episode(0).unwrap(), "observation.images.top")
+        .unwrap();
+    let nine = Video::new(frames[..9].to_vec(), 10.0).unwrap();
     let (input, out) = (p("nine.gif"), p("recon.gif"));
     write_video(std::path::Path::new(&input), &nine).unwrap();
     let reconstruct = |input: &str, extra: &[&str]| {

@@ -33,8 +33,8 @@ pub struct CounterfactualArgs {
     /// New dataset directory (must not exist).
     #[arg(long)]
     out: PathBuf,
-    /// LeRobot codebase version to write: v2.0 or v2.1.
-    #[arg(long, default_value = "v2.1")]
+    /// LeRobot codebase version to write: v3.0 (what LeRobot 0.4 and later read), v2.1 or v2.0.
+    #[arg(long, default_value = "v3.0")]
     version: String,
 }
 
@@ -59,8 +59,8 @@ pub struct GenArgs {
     split: String,
     #[arg(long, default_value_t = 10.0)]
     fps: f64,
-    /// LeRobot codebase version to write: v2.0 or v2.1.
-    #[arg(long, default_value = "v2.1")]
+    /// LeRobot codebase version to write: v3.0 (what LeRobot 0.4 and later read), v2.1 or v2.0.
+    #[arg(long, default_value = "v3.0")]
     version: String,
 }
 
@@ -91,7 +91,8 @@ fn parse_version(version: &str) -> anyhow::Result<Version> {
     match version {
         "v2.0" | "2.0" => Ok(Version::V2_0),
         "v2.1" | "2.1" => Ok(Version::V2_1),
-        other => anyhow::bail!("--version {other}: expected v2.0 or v2.1"),
+        "v3.0" | "3.0" | "v3" => Ok(Version::V3_0),
+        other => anyhow::bail!("--version {other}: expected v3.0, v2.1 or v2.0"),
     }
 }
 

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use wmunit_data::lerobot::{ACTION, STATE, Table};
+use wmunit_data::lerobot::{ACTION, Column, EPISODE_INDEX, STATE, Table};
 use wmunit_video::{Frame, Video, VideoFormat};
 
 use crate::remote::{Observation, Remote, RolloutInput};
@@ -27,10 +27,14 @@ pub struct RolloutArgs {
     /// The first frame: a PNG/JPEG (sent as it is), or a video whose first frame is used.
     #[arg(long)]
     obs: PathBuf,
-    /// Actions: a LeRobot episode table (`episode_000000.parquet`, columns
-    /// `observation.state` and `action`) or a JSON file `{"state": [...], "actions": [[...], ...]}`.
+    /// Actions: a LeRobot data table (v2.x `episode_000000.parquet`, or a v3.0 `file-000.parquet`
+    /// shared by several episodes: pick one with `--episode`; columns `observation.state` and
+    /// `action`) or a JSON file `{"state": [...], "actions": [[...], ...]}`.
     #[arg(long)]
     actions: PathBuf,
+    /// The episode to take from a data table that holds several (its `episode_index` column).
+    #[arg(long)]
+    episode: Option<i64>,
     /// Embodiment: name, id, or unique suffix (`humanoid` for `tabletop_humanoid`).
     #[arg(long)]
     embodiment: String,
@@ -72,14 +76,39 @@ impl ActionFile {
         self.actions.len() / self.action_dim.max(1)
     }
 
-    pub fn read(path: &Path) -> anyhow::Result<ActionFile> {
+    pub fn read(path: &Path, episode: Option<i64>) -> anyhow::Result<ActionFile> {
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
             .map(str::to_ascii_lowercase);
         match ext.as_deref() {
             Some("parquet") => {
-                let table = Table::read(path)?;
+                let mut table = Table::read(path)?;
+                if let Some(Column::Int(index)) = table.get(EPISODE_INDEX) {
+                    let mut held: Vec<i64> = index.clone();
+                    held.dedup();
+                    let rows: Vec<usize> = match episode {
+                        Some(e) => (0..index.len()).filter(|&r| index[r] == e).collect(),
+                        None if held.len() > 1 => bail!(
+                            "{}: holds episodes {held:?} (a shared LeRobot v3.0 file); pick one with --episode",
+                            path.display()
+                        ),
+                        None => (0..index.len()).collect(),
+                    };
+                    if rows.is_empty() {
+                        bail!(
+                            "{}: no rows of episode {} (it holds {held:?})",
+                            path.display(),
+                            episode.unwrap_or_default()
+                        );
+                    }
+                    table = table.select(&rows);
+                } else if let Some(e) = episode {
+                    bail!(
+                        "{}: --episode {e} given, but the table has no `{EPISODE_INDEX}` column",
+                        path.display()
+                    );
+                }
                 let (state_dim, states) = table.floats(path, STATE)?;
                 let (action_dim, actions) = table.floats(path, ACTION)?;
                 Ok(ActionFile {
@@ -182,7 +211,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
 
 async fn run_async(args: RolloutArgs) -> anyhow::Result<()> {
     let observation = read_observation(&args.obs)?;
-    let file = ActionFile::read(&args.actions)?;
+    let file = ActionFile::read(&args.actions, args.episode)?;
     let mut remote = Remote::connect(&args.server, &args.connect.resolve()?).await?;
     let info = remote.info.clone();
     let e = remote.embodiment(&args.embodiment)?.clone();

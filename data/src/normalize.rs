@@ -249,6 +249,7 @@ mod tests {
             mean: mean.to_vec(),
             std: std.to_vec(),
             count: Some(10),
+            quantiles: Default::default(),
             image_layout: false,
         }
     }

@@ -43,6 +43,17 @@ fn video(n: usize) -> Video {
     Video::new(frames, 10.0).unwrap()
 }
 
+fn psnr(a: &Frame, b: &Frame) -> f64 {
+    let mse = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
+        .sum::<f64>()
+        / a.as_raw().len() as f64;
+    10.0 * (255.0f64.powi(2) / mse.max(1e-12)).log10()
+}
+
 fn episode(n: usize, k: f32) -> EpisodeData {
     EpisodeData {
         task: format!("task {}", k as i32 % 2),
@@ -79,7 +90,7 @@ fn round_trip_both_versions() {
         LeRobotDataset::open(&b).unwrap(),
     );
     assert_eq!(db.info.total_frames, 62);
-    assert_eq!(db.info.total_chunks, 2);
+    assert_eq!(db.info.total_chunks, Some(2));
     assert_eq!(db.tasks.len(), 2);
     for ds in [&da, &db] {
         let ep = ds.episode(1).unwrap();
@@ -107,6 +118,146 @@ fn round_trip_both_versions() {
     }
     let img = &db.stats[KEY];
     assert!(img.image_layout && img.mean.len() == 3);
+}
+
+#[test]
+fn v3_shares_files_rolls_over_and_reads_back_like_v2() {
+    let dir = tempfile::tempdir().unwrap();
+    let (v3, v2) = (dir.path().join("v30"), dir.path().join("v21"));
+    let lengths = [20, 17, 25, 9, 12];
+    // Limits small enough that both kinds of file roll over part way (a few kB per episode).
+    let mut w = DatasetWriter::create(&v3, spec(Version::V3_0))
+        .unwrap()
+        .file_size_limits(0.005, 0.0008);
+    for (i, &n) in lengths.iter().enumerate() {
+        w.add_episode(&episode(n, i as f32)).unwrap();
+    }
+    w.finish().unwrap();
+    write(&v2, Version::V2_1, &lengths);
+    for f in ["meta/info.json", "meta/tasks.parquet", "meta/stats.json"] {
+        assert!(v3.join(f).is_file(), "{f}");
+    }
+    assert!(
+        v3.join("meta/episodes/chunk-000/file-000.parquet")
+            .is_file()
+    );
+    assert!(
+        !v3.join("meta/episodes.jsonl").exists()
+            && !v3.join("data/chunk-000/episode_000000.parquet").exists()
+    );
+    let (d3, d2) = (
+        LeRobotDataset::open(&v3).unwrap(),
+        LeRobotDataset::open(&v2).unwrap(),
+    );
+    assert_eq!(d3.info.codebase_version, "v3.0");
+    assert_eq!((d3.info.total_chunks, d3.info.total_videos), (None, None));
+    assert_eq!(d3.tasks, d2.tasks);
+    // Shared files: several episodes per file, and more than one file of each kind, numbered
+    // with chunks_size 2 files per chunk folder.
+    let data_files: std::collections::BTreeSet<_> = d3
+        .locations
+        .values()
+        .map(|l| (l.data_chunk, l.data_file))
+        .collect();
+    let video_files: std::collections::BTreeSet<_> = d3
+        .locations
+        .values()
+        .map(|l| (l.videos[KEY].chunk, l.videos[KEY].file))
+        .collect();
+    assert!(
+        data_files.len() > 1 && data_files.len() < lengths.len(),
+        "{data_files:?}"
+    );
+    assert!(
+        video_files.len() > 1 && video_files.len() < lengths.len(),
+        "{video_files:?}"
+    );
+    assert!(video_files.contains(&(1, 0)) || data_files.contains(&(1, 0)));
+    let mut start = 0;
+    for (e, &n) in lengths.iter().enumerate() {
+        let loc = &d3.locations[&e];
+        assert_eq!((loc.from_index, loc.to_index), (start, start + n as i64));
+        start += n as i64;
+        let (a, b) = (d3.episode(e).unwrap(), d2.episode(e).unwrap());
+        assert_eq!(a, b, "episode {e}");
+        assert!(
+            (a.timestamp[0]).abs() < 1e-9,
+            "timestamps restart per episode"
+        );
+        // Frames decoded from the episode's own keyframe in the shared file: each is its own
+        // source frame (the encoder's rate control carries over between episodes, so the
+        // pictures are not bit-equal to the v2.1 file's), not a neighbour.
+        let frames = d3.frames(&a, KEY).unwrap();
+        assert_eq!(frames.len(), n);
+        let source = video(n);
+        for (t, f) in frames.iter().enumerate() {
+            let own = psnr(f, &source.frames()[t]);
+            assert!(own > 30.0, "episode {e} frame {t}: {own:.1} dB");
+            for u in [t.wrapping_sub(1), t + 1] {
+                if let Some(other) = source.frames().get(u) {
+                    assert!(
+                        psnr(f, other) < own,
+                        "episode {e} frame {t} looks like frame {u}"
+                    );
+                }
+            }
+        }
+    }
+    // Whole-dataset statistics equal v2.1's aggregate; v3.0 adds quantiles.
+    for key in ["observation.state", "action", KEY] {
+        let (a, b) = (&d3.stats[key], &d2.stats[key]);
+        for i in 0..a.mean.len() {
+            assert!((a.mean[i] - b.mean[i]).abs() < 1e-9 && (a.std[i] - b.std[i]).abs() < 1e-9);
+        }
+        assert_eq!(a.count, Some(83));
+        let (q01, q50, q99) = (
+            &a.quantiles["q01"],
+            &a.quantiles["q50"],
+            &a.quantiles["q99"],
+        );
+        for i in 0..a.mean.len() {
+            assert!(
+                a.min[i] <= q01[i] && q01[i] <= q50[i] && q50[i] <= q99[i] && q99[i] <= a.max[i]
+            );
+        }
+    }
+    // Episode rows through the `index` column of a shared file: only the episode's rows.
+    let table = d3.episode_table(3).unwrap();
+    assert_eq!(table.rows(), 9);
+    // A frame range check: episode 2's span starts where episode 1's ended when they share a file.
+    let (s1, s2) = (d3.locations[&1].videos[KEY], d3.locations[&2].videos[KEY]);
+    if (s1.chunk, s1.file) == (s2.chunk, s2.file) {
+        assert!((s2.from_timestamp - s1.to_timestamp).abs() < 1e-9);
+    } else {
+        assert_eq!(s2.from_timestamp, 0.0);
+    }
+}
+
+#[test]
+fn v3_metadata_errors_name_the_file_and_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("v30");
+    let mut w = DatasetWriter::create(&root, spec(Version::V3_0)).unwrap();
+    w.add_episode(&episode(6, 0.0)).unwrap();
+    w.finish().unwrap();
+    // total_episodes disagreeing with meta/episodes/.
+    let info_path = root.join("meta/info.json");
+    let info = std::fs::read_to_string(&info_path).unwrap();
+    std::fs::write(
+        &info_path,
+        info.replace("\"total_episodes\": 1", "\"total_episodes\": 2"),
+    )
+    .unwrap();
+    let err = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(
+        err.contains("info.json") && err.contains("meta/episodes/"),
+        "{err}"
+    );
+    std::fs::write(&info_path, &info).unwrap();
+    // No episodes metadata at all.
+    std::fs::remove_dir_all(root.join("meta/episodes")).unwrap();
+    let err = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(err.contains("meta/episodes"), "{err}");
 }
 
 #[test]
@@ -229,11 +380,11 @@ fn malformed_datasets_are_named() {
     let info = root.join("meta/info.json");
     let text = std::fs::read_to_string(&info)
         .unwrap()
-        .replace("\"v2.1\"", "\"v3.0\"");
+        .replace("\"v2.1\"", "\"v4.0\"");
     std::fs::write(&info, text).unwrap();
     let err = LeRobotDataset::open(&root).unwrap_err().to_string();
     assert!(
-        err.contains("codebase_version") && err.contains("v3.0"),
+        err.contains("codebase_version") && err.contains("v4.0"),
         "{err}"
     );
     assert!(

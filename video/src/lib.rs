@@ -19,7 +19,7 @@ mod mp4_io;
 mod video;
 
 pub use error::VideoError;
-pub use mp4_io::read_mp4_yuv420;
+pub use mp4_io::{H264Mp4Writer, read_mp4_yuv420};
 pub use video::{Frame, Video};
 
 use std::path::Path;
@@ -79,6 +79,22 @@ pub fn read_video(path: &Path) -> Result<Video, VideoError> {
     };
     if video.is_empty() {
         return Err(VideoError::invalid(path, "the video has no frames"));
+    }
+    Ok(video)
+}
+
+/// Reads up to `count` frames from frame `start` on. An H.264 MP4 without B-frames is decoded
+/// from the last keyframe at or before `start` only; other videos are read whole and cut.
+pub fn read_video_range(path: &Path, start: usize, count: usize) -> Result<Video, VideoError> {
+    let video = match VideoFormat::of(path) {
+        Some(VideoFormat::Mp4) => mp4_io::read_range(path, start, count)?,
+        _ => read_video(path)?.range(start, count),
+    };
+    if video.is_empty() {
+        return Err(VideoError::invalid(
+            path,
+            format!("the video has no frames from frame {start} on"),
+        ));
     }
     Ok(video)
 }

@@ -20,6 +20,9 @@ enum H264Track {
         length_size: usize,
         parameter_sets: Vec<u8>,
         sample_count: u32,
+        /// Where decoding may start: `(sample number, index of its picture in presentation
+        /// order)`, in increasing order; sample 1 is always one.
+        entry_points: Vec<(u32, usize)>,
     },
     /// Not H.264: the message names the codec for the ffmpeg fallback.
     Other(String),
@@ -71,14 +74,76 @@ fn open(path: &Path) -> Result<(mp4::Mp4Reader<BufReader<std::fs::File>>, H264Tr
         length_size: usize::from(avc1.avcc.length_size_minus_one & 3) + 1,
         parameter_sets,
         sample_count: track.sample_count(),
+        entry_points: entry_points(track),
     };
     Ok((reader, info))
 }
 
-/// Decodes up to `max_frames` pictures of an H.264 MP4, handing each decoded picture to `sink`.
-/// Returns the frame rate.
+/// The sync samples decoding can start at without losing or reordering pictures: those that
+/// open a closed group, i.e. every sample before them in decode order is shown before them and
+/// none after them is. With the picture's index in presentation order (from the `stts` and
+/// `ctts` timing tables, so no sample is read). Sample 1 is always an entry point.
+fn entry_points(track: &mp4::Mp4Track) -> Vec<(u32, usize)> {
+    let stbl = &track.trak.mdia.minf.stbl;
+    let n = track.sample_count() as usize;
+    let mut offsets = stbl
+        .ctts
+        .iter()
+        .flat_map(|c| &c.entries)
+        .flat_map(|e| std::iter::repeat_n(i64::from(e.sample_offset), e.sample_count as usize));
+    let mut pts = Vec::with_capacity(n);
+    let mut dts = 0i64;
+    for e in &stbl.stts.entries {
+        for _ in 0..e.sample_count {
+            pts.push(dts + offsets.next().unwrap_or(0));
+            dts += i64::from(e.sample_delta);
+        }
+    }
+    if pts.len() != n {
+        return vec![(1, 0)];
+    }
+    let sync: Vec<usize> = match &stbl.stss {
+        Some(stss) => stss.entries.iter().map(|&s| s as usize - 1).collect(),
+        None => (0..n).collect(),
+    };
+    closed_group_starts(&pts, &sync)
+}
+
+/// [`entry_points`] from each sample's presentation time (decode order) and the 0-based sync
+/// samples.
+fn closed_group_starts(pts: &[i64], sync: &[usize]) -> Vec<(u32, usize)> {
+    let n = pts.len();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by_key(|&i| (pts[i], i));
+    let mut rank = vec![0; n];
+    for (k, &i) in order.iter().enumerate() {
+        rank[i] = k;
+    }
+    let mut points = vec![(1, 0)];
+    let mut prefix_max = 0; // the largest rank among samples 0..i
+    let mut next_sync = sync.iter().peekable();
+    for i in 0..n {
+        while next_sync.peek().is_some_and(|&&s| s < i) {
+            next_sync.next();
+        }
+        let is_sync = next_sync.peek().is_some_and(|&&s| s == i);
+        if i > 0 && is_sync && rank[i] == i && prefix_max < i {
+            points.push((i as u32 + 1, i));
+        }
+        prefix_max = prefix_max.max(rank[i]);
+    }
+    points
+}
+
+/// Decodes up to `max_frames` pictures of an H.264 MP4 from picture `start` on (in presentation
+/// order), handing each to `sink`. Returns the frame rate.
+///
+/// Decoding starts at the last entry point (a keyframe opening a closed group) whose picture is
+/// at or before `start`, so a shared LeRobot v3.0 file is read from its episode's keyframe, not
+/// from its beginning.
 fn decode(
     path: &Path,
+    start: usize,
     max_frames: usize,
     sink: &mut dyn FnMut(&openh264::decoder::DecodedYUV<'_>),
 ) -> Result<Option<f64>, VideoError> {
@@ -89,10 +154,18 @@ fn decode(
         length_size,
         parameter_sets,
         sample_count,
+        entry_points,
     } = info
     else {
         return Ok(None);
     };
+    let (first_sample, first_picture) = entry_points
+        .iter()
+        .copied()
+        .take_while(|&(_, picture)| picture <= start)
+        .last()
+        .unwrap_or((1, 0));
+    let mut to_skip = start - first_picture;
     // No flush after each packet: with B-frames (High profile, e.g. libx264 defaults) an early
     // flush breaks the decoder's reordering; the remaining pictures are flushed at the end.
     let config = openh264::decoder::DecoderConfig::new()
@@ -101,7 +174,15 @@ fn decode(
         .map_err(|e| VideoError::invalid(path, format!("OpenH264 decoder: {e}")))?;
     let mut produced = 0;
     let mut packet = Vec::new();
-    for sample_id in 1..=sample_count {
+    let mut emit = |yuv: &openh264::decoder::DecodedYUV<'_>, produced: &mut usize| {
+        if to_skip > 0 {
+            to_skip -= 1;
+        } else if *produced < max_frames {
+            sink(yuv);
+            *produced += 1;
+        }
+    };
+    for sample_id in first_sample..=sample_count {
         if produced >= max_frames {
             return Ok(Some(fps));
         }
@@ -117,7 +198,7 @@ fn decode(
                 )
             })?;
         packet.clear();
-        if sample_id == 1 {
+        if sample_id == first_sample {
             packet.extend_from_slice(&parameter_sets);
         }
         avcc_to_annex_b(&sample.bytes, length_size, &mut packet)
@@ -129,25 +210,29 @@ fn decode(
             )
         })?;
         if let Some(yuv) = decoded {
-            sink(&yuv);
-            produced += 1;
+            emit(&yuv, &mut produced);
         }
     }
     let rest = decoder
         .flush_remaining()
         .map_err(|e| VideoError::invalid(path, format!("H.264 decoding failed at the end: {e}")))?;
-    for yuv in rest.iter().take(max_frames.saturating_sub(produced)) {
-        sink(yuv);
+    for yuv in &rest {
+        emit(yuv, &mut produced);
     }
     Ok(Some(fps))
 }
 
 pub(crate) fn read(path: &Path) -> Result<Video, VideoError> {
+    read_range(path, 0, usize::MAX)
+}
+
+/// Up to `count` pictures from picture `start` on; other codecs go through ffmpeg (whole file).
+pub(crate) fn read_range(path: &Path, start: usize, count: usize) -> Result<Video, VideoError> {
     let mut frames = Vec::new();
-    match decode(path, usize::MAX, &mut |yuv| frames.push(to_rgb(yuv)))? {
+    match decode(path, start, count, &mut |yuv| frames.push(to_rgb(yuv)))? {
         Some(fps) => Video::new(frames, fps).map_err(|e| VideoError::invalid(path, e)),
         None => match open(path)?.1 {
-            H264Track::Other(what) => ffmpeg::read(path, &what),
+            H264Track::Other(what) => Ok(ffmpeg::read(path, &what)?.range(start, count)),
             H264Track::Avc { .. } => Err(VideoError::invalid(
                 path,
                 "unreachable: H.264 track not decoded",
@@ -161,7 +246,7 @@ pub(crate) fn read(path: &Path) -> Result<Video, VideoError> {
 /// decoder reproduces.
 pub fn read_mp4_yuv420(path: &Path, max_frames: usize) -> Result<Vec<Vec<u8>>, VideoError> {
     let mut out = Vec::new();
-    let decoded = decode(path, max_frames, &mut |yuv| {
+    let decoded = decode(path, 0, max_frames, &mut |yuv| {
         let (w, h) = yuv.dimensions();
         let (sy, su, sv) = yuv.strides();
         let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
@@ -243,105 +328,220 @@ fn annex_b_units(data: &[u8]) -> Vec<&[u8]> {
 /// 4:2:0 chroma needs even sizes.
 pub(crate) fn write(path: &Path, video: &Video) -> Result<(), VideoError> {
     let (w, h) = video.dimensions();
-    if w % 2 != 0 || h % 2 != 0 {
-        return Err(VideoError::invalid(
-            path,
-            format!("H.264 needs even frame sizes, got {w}x{h}"),
-        ));
-    }
-    let fps = video.fps;
-    let config = EncoderConfig::new()
-        .max_frame_rate(FrameRate::from_hz(fps as f32))
-        .rate_control_mode(RateControlMode::Quality)
-        .bitrate(BitRate::from_bps(
-            (f64::from(w * h) * fps * 2.0).clamp(100_000.0, 4e8) as u32,
-        ))
-        .qp(QpRange::new(0, 18))
-        .skip_frames(false);
-    let mut encoder = Encoder::with_api_config(OpenH264API::from_source(), config)
-        .map_err(|e| VideoError::invalid(path, format!("OpenH264 encoder: {e}")))?;
+    let mut out = H264Mp4Writer::create(path, w, h, video.fps)?;
+    out.append(video)?;
+    out.finish()
+}
 
-    let timescale = 90_000u32;
-    let duration = (f64::from(timescale) / fps).round() as u32;
-    let mut sps = None;
-    let mut pps = None;
-    let mut samples = Vec::with_capacity(video.len());
-    for (i, frame) in video.frames().iter().enumerate() {
-        let yuv =
-            YUVBuffer::from_rgb8_source(RgbSliceU8::new(frame.as_raw(), (w as usize, h as usize)));
-        let stream = encoder.encode(&yuv).map_err(|e| {
-            VideoError::invalid(path, format!("H.264 encoding failed at frame {i}: {e}"))
-        })?;
-        let is_sync = matches!(stream.frame_type(), FrameType::IDR | FrameType::I);
-        let bytes = stream.to_vec();
-        let mut avcc = Vec::with_capacity(bytes.len());
-        for unit in annex_b_units(&bytes) {
-            match unit[0] & 0x1f {
-                7 => sps = Some(unit.to_vec()),
-                8 => pps = Some(unit.to_vec()),
-                _ => {
-                    avcc.extend_from_slice(&(unit.len() as u32).to_be_bytes());
-                    avcc.extend_from_slice(unit);
-                }
-            }
-        }
-        if avcc.is_empty() {
+/// An H.264 MP4 written segment by segment, each segment starting on an IDR picture, so a reader
+/// can start decoding at any segment (LeRobot v3.0 keeps many episodes in one video file).
+/// Samples go to the file as they are encoded; [`H264Mp4Writer::finish`] writes the index.
+pub struct H264Mp4Writer {
+    path: std::path::PathBuf,
+    size: (u32, u32),
+    encoder: Encoder,
+    /// Open once the first picture gave the SPS and PPS the track header needs.
+    writer: Option<mp4::Mp4Writer<std::io::BufWriter<std::fs::File>>>,
+    timescale: u32,
+    duration: u32,
+    frames: usize,
+    bytes: u64,
+}
+
+impl H264Mp4Writer {
+    /// A writer for frames of `width`×`height` at `fps`; `path` is created (truncated) at the
+    /// first picture.
+    pub fn create(
+        path: &Path,
+        width: u32,
+        height: u32,
+        fps: f64,
+    ) -> Result<H264Mp4Writer, VideoError> {
+        if width % 2 != 0 || height % 2 != 0 || width == 0 || height == 0 {
             return Err(VideoError::invalid(
                 path,
-                format!("the encoder produced no picture for frame {i}"),
+                format!("H.264 needs even, non-zero frame sizes, got {width}x{height}"),
             ));
         }
-        samples.push(mp4::Mp4Sample {
-            start_time: i as u64 * u64::from(duration),
-            duration,
-            rendering_offset: 0,
-            is_sync,
-            bytes: avcc.into(),
-        });
-    }
-    let (Some(sps), Some(pps)) = (sps, pps) else {
-        return Err(VideoError::invalid(path, "the encoder produced no SPS/PPS"));
-    };
-
-    let file = std::fs::File::create(path).map_err(|e| VideoError::io(path, e))?;
-    let mp4_err = |e: mp4::Error| VideoError::invalid(path, format!("cannot write MP4: {e}"));
-    let config = mp4::Mp4Config {
-        major_brand: "isom".parse().map_err(mp4_err)?,
-        minor_version: 512,
-        compatible_brands: ["isom", "iso2", "avc1", "mp41"]
-            .iter()
-            .map(|b| b.parse())
-            .collect::<Result<_, _>>()
-            .map_err(mp4_err)?,
-        timescale: 1000,
-    };
-    let mut writer =
-        mp4::Mp4Writer::write_start(std::io::BufWriter::new(file), &config).map_err(mp4_err)?;
-    writer
-        .add_track(&mp4::TrackConfig {
-            track_type: mp4::TrackType::Video,
+        if !(fps.is_finite() && fps > 0.0) {
+            return Err(VideoError::invalid(
+                path,
+                format!("frame rate {fps} is not positive"),
+            ));
+        }
+        let config = EncoderConfig::new()
+            .max_frame_rate(FrameRate::from_hz(fps as f32))
+            .rate_control_mode(RateControlMode::Quality)
+            .bitrate(BitRate::from_bps(
+                (f64::from(width * height) * fps * 2.0).clamp(100_000.0, 4e8) as u32,
+            ))
+            .qp(QpRange::new(0, 18))
+            .skip_frames(false);
+        let encoder = Encoder::with_api_config(OpenH264API::from_source(), config)
+            .map_err(|e| VideoError::invalid(path, format!("OpenH264 encoder: {e}")))?;
+        let timescale = 90_000u32;
+        Ok(H264Mp4Writer {
+            path: path.to_path_buf(),
+            size: (width, height),
+            encoder,
+            writer: None,
             timescale,
-            language: "und".into(),
-            media_conf: mp4::MediaConfig::AvcConfig(mp4::AvcConfig {
-                width: w as u16,
-                height: h as u16,
-                seq_param_set: sps,
-                pic_param_set: pps,
-            }),
+            duration: (f64::from(timescale) / fps).round() as u32,
+            frames: 0,
+            bytes: 0,
         })
-        .map_err(mp4_err)?;
-    for sample in &samples {
-        writer.write_sample(1, sample).map_err(mp4_err)?;
     }
-    writer.write_end().map_err(mp4_err)?;
-    let mut inner = writer.into_writer();
-    std::io::Write::flush(&mut inner).map_err(|e| VideoError::io(path, e))?;
-    Ok(())
+
+    /// Pictures written so far (the first picture of the next segment has this index).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Bytes of coded pictures written so far (the file is this plus a small index).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Appends `video` as one segment whose first picture is an IDR picture.
+    pub fn append(&mut self, video: &Video) -> Result<(), VideoError> {
+        let path = self.path.clone();
+        if video.dimensions() != self.size {
+            let (w, h) = video.dimensions();
+            return Err(VideoError::invalid(
+                &path,
+                format!(
+                    "a segment of {w}x{h} frames in a {}x{} video",
+                    self.size.0, self.size.1
+                ),
+            ));
+        }
+        let (w, h) = (self.size.0 as usize, self.size.1 as usize);
+        self.encoder.force_intra_frame();
+        for (i, frame) in video.frames().iter().enumerate() {
+            let yuv = YUVBuffer::from_rgb8_source(RgbSliceU8::new(frame.as_raw(), (w, h)));
+            let stream = self.encoder.encode(&yuv).map_err(|e| {
+                VideoError::invalid(&path, format!("H.264 encoding failed at frame {i}: {e}"))
+            })?;
+            let is_sync = matches!(stream.frame_type(), FrameType::IDR | FrameType::I);
+            let bytes = stream.to_vec();
+            let (mut sps, mut pps) = (None, None);
+            let mut avcc = Vec::with_capacity(bytes.len());
+            for unit in annex_b_units(&bytes) {
+                match unit[0] & 0x1f {
+                    7 => sps = Some(unit.to_vec()),
+                    8 => pps = Some(unit.to_vec()),
+                    _ => {
+                        avcc.extend_from_slice(&(unit.len() as u32).to_be_bytes());
+                        avcc.extend_from_slice(unit);
+                    }
+                }
+            }
+            if avcc.is_empty() {
+                return Err(VideoError::invalid(
+                    &path,
+                    format!("the encoder produced no picture for frame {i}"),
+                ));
+            }
+            if self.writer.is_none() {
+                let (Some(sps), Some(pps)) = (sps, pps) else {
+                    return Err(VideoError::invalid(
+                        &path,
+                        "the encoder produced no SPS/PPS",
+                    ));
+                };
+                self.writer = Some(self.start(sps, pps)?);
+            }
+            let sample = mp4::Mp4Sample {
+                start_time: self.frames as u64 * u64::from(self.duration),
+                duration: self.duration,
+                rendering_offset: 0,
+                is_sync,
+                bytes: avcc.into(),
+            };
+            self.bytes += sample.bytes.len() as u64;
+            if let Some(writer) = self.writer.as_mut() {
+                writer
+                    .write_sample(1, &sample)
+                    .map_err(|e| VideoError::invalid(&path, format!("cannot write MP4: {e}")))?;
+            }
+            self.frames += 1;
+        }
+        Ok(())
+    }
+
+    fn start(
+        &self,
+        sps: Vec<u8>,
+        pps: Vec<u8>,
+    ) -> Result<mp4::Mp4Writer<std::io::BufWriter<std::fs::File>>, VideoError> {
+        let path = &self.path;
+        let file = std::fs::File::create(path).map_err(|e| VideoError::io(path, e))?;
+        let mp4_err = |e: mp4::Error| VideoError::invalid(path, format!("cannot write MP4: {e}"));
+        let config = mp4::Mp4Config {
+            major_brand: "isom".parse().map_err(mp4_err)?,
+            minor_version: 512,
+            compatible_brands: ["isom", "iso2", "avc1", "mp41"]
+                .iter()
+                .map(|b| b.parse())
+                .collect::<Result<_, _>>()
+                .map_err(mp4_err)?,
+            timescale: 1000,
+        };
+        let mut writer =
+            mp4::Mp4Writer::write_start(std::io::BufWriter::new(file), &config).map_err(mp4_err)?;
+        writer
+            .add_track(&mp4::TrackConfig {
+                track_type: mp4::TrackType::Video,
+                timescale: self.timescale,
+                language: "und".into(),
+                media_conf: mp4::MediaConfig::AvcConfig(mp4::AvcConfig {
+                    width: self.size.0 as u16,
+                    height: self.size.1 as u16,
+                    seq_param_set: sps,
+                    pic_param_set: pps,
+                }),
+            })
+            .map_err(mp4_err)?;
+        Ok(writer)
+    }
+
+    /// Writes the index and closes the file.
+    pub fn finish(self) -> Result<(), VideoError> {
+        let path = &self.path;
+        let Some(mut writer) = self.writer else {
+            return Err(VideoError::invalid(
+                path,
+                "refusing to write a video with no frames",
+            ));
+        };
+        writer
+            .write_end()
+            .map_err(|e| VideoError::invalid(path, format!("cannot write MP4: {e}")))?;
+        let mut inner = writer.into_writer();
+        std::io::Write::flush(&mut inner).map_err(|e| VideoError::io(path, e))
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn decoding_starts_only_at_closed_groups() {
+        // No reordering: every sync sample is an entry point.
+        assert_eq!(
+            closed_group_starts(&[0, 1, 2, 3, 4, 5], &[0, 3]),
+            [(1, 0), (4, 3)]
+        );
+        // B-frames in closed groups (decode order I0 P2 B1 | I3 P5 B4).
+        assert_eq!(
+            closed_group_starts(&[0, 2, 1, 3, 5, 4], &[0, 3]),
+            [(1, 0), (4, 3)]
+        );
+        // An open group (I6 followed in decode order by B4 B5, shown before it) is not one.
+        let open = [0, 3, 1, 2, 6, 4, 5, 9, 7, 8];
+        assert_eq!(closed_group_starts(&open, &[0, 4]), [(1, 0)]);
+    }
 
     #[test]
     fn annex_b_round_trip() {

@@ -78,6 +78,14 @@ impl Video {
         self.frames.first().map_or((0, 0), |f| f.dimensions())
     }
 
+    /// Up to `count` frames from `start` on.
+    pub fn range(self, start: usize, count: usize) -> Video {
+        Video {
+            frames: self.frames.into_iter().skip(start).take(count).collect(),
+            fps: self.fps,
+        }
+    }
+
     /// The frames from `start` on (used to skip conditioning frames before scoring).
     pub fn skip(&self, start: usize) -> Video {
         Video {

@@ -5,7 +5,9 @@
 
 use sha2::{Digest, Sha256};
 use std::path::PathBuf;
-use wmunit_video::{Frame, Video, read_mp4_yuv420, read_video, write_video};
+use wmunit_video::{
+    Frame, H264Mp4Writer, Video, read_mp4_yuv420, read_video, read_video_range, write_video,
+};
 
 fn data(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -96,6 +98,54 @@ fn mp4_round_trip_keeps_frames_rate_and_quality() {
     for (a, b) in video.frames().iter().zip(back.frames()) {
         assert!(psnr(a, b) > 35.0, "PSNR {}", psnr(a, b));
     }
+}
+
+#[test]
+fn segments_start_on_keyframes_and_ranges_decode_like_the_whole_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("shared.mp4");
+    let lengths = [7, 4, 9];
+    let mut writer = H264Mp4Writer::create(&path, 64, 48, 10.0).unwrap();
+    let mut starts = Vec::new();
+    for (k, &n) in lengths.iter().enumerate() {
+        starts.push(writer.frames());
+        let segment = real_video(n + 3 * k, 64, 48).skip(3 * k);
+        writer.append(&segment).unwrap();
+    }
+    assert_eq!(writer.frames(), 20);
+    assert!(writer.bytes() > 0);
+    let wrong = test_video(2, 32, 32);
+    assert!(
+        writer
+            .append(&wrong)
+            .unwrap_err()
+            .to_string()
+            .contains("32x32")
+    );
+    writer.finish().unwrap();
+    let whole = read_video(&path).unwrap();
+    assert_eq!(whole.len(), 20);
+    // Each segment, and a range starting mid-segment, decoded on its own: the same pictures.
+    let mut ranges: Vec<(usize, usize)> = starts.iter().copied().zip(lengths).collect();
+    ranges.push((starts[1] + 2, 5));
+    for (start, n) in ranges {
+        let part = read_video_range(&path, start, n).unwrap();
+        assert_eq!(part.len(), n, "range {start}+{n}");
+        for (i, frame) in part.frames().iter().enumerate() {
+            assert_eq!(
+                frame,
+                &whole.frames()[start + i],
+                "range {start}+{n}, frame {i}"
+            );
+        }
+    }
+    // A range past the end is cut short; one wholly past it is an error naming the file.
+    assert_eq!(read_video_range(&path, 18, 10).unwrap().len(), 2);
+    let err = read_video_range(&path, 25, 1).unwrap_err().to_string();
+    assert!(
+        err.contains("shared.mp4") && err.contains("frame 25"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -1,14 +1,17 @@
-//! Reading a LeRobot v2.0 / v2.1 dataset: metadata up front, episodes and their videos on demand.
+//! Reading a LeRobot v2.0 / v2.1 / v3.0 dataset: metadata up front, episodes and their videos on
+//! demand. A v3.0 episode is read from its rows of a shared parquet file (only the row groups
+//! that hold them) and its span of a shared video file (decoded from its keyframe).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use wmunit_video::{Frame, read_video};
+use wmunit_video::{Frame, read_video, read_video_range};
 
 use super::info::Info;
 use super::meta::{
     EpisodeMeta, EpisodeStats, FeatureStats, Modality, TaskMeta, read_json, read_jsonl,
 };
+use super::meta_v3::{EpisodeLocation, VideoSpan, read_episodes, read_tasks};
 use super::table::Table;
 use crate::DataError;
 
@@ -34,6 +37,8 @@ pub struct LeRobotDataset {
     pub stats: BTreeMap<String, FeatureStats>,
     /// GR00T's `meta/modality.json` when present: named slices of state and action.
     pub modality: Option<Modality>,
+    /// v3.0: where each episode's rows and frames sit in the shared files, by episode index.
+    pub locations: BTreeMap<usize, EpisodeLocation>,
 }
 
 /// One episode's numeric columns, row-major.
@@ -78,26 +83,49 @@ impl LeRobotDataset {
             )));
         }
         let info = Info::read(&info_path)?;
-        let episodes_path = meta.join("episodes.jsonl");
-        let mut episodes: Vec<EpisodeMeta> = read_jsonl(&episodes_path)?;
-        episodes.sort_by_key(|e| e.episode_index);
+        let (episodes, tasks, locations) = if info.is_v3() {
+            let keys: Vec<&str> = info.video_keys().collect();
+            let (episodes, locations): (Vec<EpisodeMeta>, Vec<EpisodeLocation>) =
+                read_episodes(root, &keys)?.into_iter().unzip();
+            let locations = episodes
+                .iter()
+                .map(|e| e.episode_index)
+                .zip(locations)
+                .collect();
+            let tasks_path = meta.join("tasks.parquet");
+            let tasks = if tasks_path.is_file() {
+                read_tasks(&tasks_path)?
+            } else {
+                Vec::new()
+            };
+            (episodes, tasks, locations)
+        } else {
+            let mut episodes: Vec<EpisodeMeta> = read_jsonl(&meta.join("episodes.jsonl"))?;
+            episodes.sort_by_key(|e| e.episode_index);
+            let tasks_path = meta.join("tasks.jsonl");
+            let tasks = if tasks_path.is_file() {
+                read_jsonl(&tasks_path)?
+            } else {
+                Vec::new()
+            };
+            (episodes, tasks, BTreeMap::new())
+        };
         if episodes.len() != info.total_episodes {
+            let listing = if info.is_v3() {
+                "meta/episodes/"
+            } else {
+                "meta/episodes.jsonl"
+            };
             return Err(DataError::malformed(
                 &info_path,
                 "total_episodes",
                 format!(
-                    "{} but meta/episodes.jsonl lists {}",
+                    "{} but {listing} lists {}",
                     info.total_episodes,
                     episodes.len()
                 ),
             ));
         }
-        let tasks_path = meta.join("tasks.jsonl");
-        let tasks = if tasks_path.is_file() {
-            read_jsonl(&tasks_path)?
-        } else {
-            Vec::new()
-        };
         let stats_path = meta.join("stats.json");
         let episode_stats_path = meta.join("episodes_stats.jsonl");
         let stats = if stats_path.is_file() {
@@ -120,6 +148,7 @@ impl LeRobotDataset {
             tasks,
             stats,
             modality,
+            locations,
         })
     }
 
@@ -140,24 +169,53 @@ impl LeRobotDataset {
             })
     }
 
+    fn location(&self, episode: usize) -> Result<&EpisodeLocation, DataError> {
+        self.locations.get(&episode).ok_or_else(|| {
+            DataError::invalid(format!(
+                "{}: no location for episode {episode} in meta/episodes/",
+                self.root.display()
+            ))
+        })
+    }
+
+    /// The file holding the episode's rows, and those rows as stored, every column.
+    fn raw_table(&self, episode: usize) -> Result<(PathBuf, Table), DataError> {
+        if self.info.is_v3() {
+            let loc = self.location(episode)?;
+            let path = self
+                .root
+                .join(self.info.data_file_at(loc.data_chunk, loc.data_file));
+            let table = Table::read_range(&path, INDEX, loc.from_index, loc.to_index)?;
+            Ok((path, table))
+        } else {
+            let path = self.root.join(self.info.data_file(episode));
+            let table = Table::read(&path)?;
+            Ok((path, table))
+        }
+    }
+
     /// One episode's table as stored, every column (after [`LeRobotDataset::episode`]'s checks
     /// pass, so it is the table the trainer reads).
     pub fn episode_table(&self, episode: usize) -> Result<Table, DataError> {
         self.episode(episode)?;
-        Table::read(&self.root.join(self.info.data_file(episode)))
+        Ok(self.raw_table(episode)?.1)
     }
 
     /// Reads and checks one episode's table.
     pub fn episode(&self, episode: usize) -> Result<Episode, DataError> {
         let meta = self.meta_of(episode)?;
-        let path = self.root.join(self.info.data_file(episode));
-        let table = Table::read(&path)?;
+        let (path, table) = self.raw_table(episode)?;
         let n = table.rows();
         if n != meta.length {
+            let listing = if self.info.is_v3() {
+                "meta/episodes/"
+            } else {
+                "meta/episodes.jsonl"
+            };
             return Err(DataError::malformed(
                 &path,
                 "length",
-                format!("{n} rows but meta/episodes.jsonl says {}", meta.length),
+                format!("{n} rows but {listing} says {}", meta.length),
             ));
         }
         if n == 0 {
@@ -242,20 +300,58 @@ impl LeRobotDataset {
                 )));
             }
         }
-        let rel = self.info.video_file(episode, video_key).unwrap_or_default();
-        Ok(self.root.join(rel))
+        let rel = if self.info.is_v3() {
+            let span = self.video_span(episode, video_key)?;
+            self.info.video_file_at(video_key, span.chunk, span.file)
+        } else {
+            self.info.video_file(episode, video_key)
+        };
+        Ok(self.root.join(rel.unwrap_or_default()))
     }
 
-    /// The frames of `video_key` at each of the episode's timestamps.
+    fn video_span(&self, episode: usize, video_key: &str) -> Result<VideoSpan, DataError> {
+        self.location(episode)?
+            .videos
+            .get(video_key)
+            .copied()
+            .ok_or_else(|| {
+                DataError::invalid(format!(
+                    "{}: episode {episode} has no `videos/{video_key}/…` columns in meta/episodes/",
+                    self.root.display()
+                ))
+            })
+    }
+
+    /// The frames of `video_key` at each of the episode's timestamps. In v3.0 the episode's
+    /// frame `i` is the shared file's frame at `from_timestamp + i / fps`.
     pub fn frames(&self, episode: &Episode, video_key: &str) -> Result<Vec<Frame>, DataError> {
         let path = self.video_path(episode.index, video_key)?;
-        let video = read_video(&path)?;
         let fps = self.info.features[video_key]
             .info
             .as_ref()
             .and_then(|i| i.get("video.fps"))
             .and_then(|v| v.as_f64())
             .unwrap_or(self.info.fps);
+        if !self.info.is_v3() {
+            let video = read_video(&path)?;
+            return align_frames(&path, video.into_frames(), &episode.timestamp, fps);
+        }
+        let span = self.video_span(episode.index, video_key)?;
+        let exact = span.from_timestamp * fps;
+        let start = exact.round();
+        if (start - exact).abs() / fps > TIMESTAMP_TOLERANCE_S || start < 0.0 {
+            return Err(DataError::malformed(
+                &path,
+                format!("videos/{video_key}/from_timestamp"),
+                format!(
+                    "episode {}: {} s falls between frames at {fps} fps",
+                    episode.index, span.from_timestamp
+                ),
+            ));
+        }
+        let last = episode.timestamp.last().copied().unwrap_or(0.0);
+        let count = (f64::from(last) * fps).round().max(0.0) as usize + 1;
+        let video = read_video_range(&path, start as usize, count)?;
         align_frames(&path, video.into_frames(), &episode.timestamp, fps)
     }
 }

@@ -7,13 +7,22 @@ use serde::{Deserialize, Serialize};
 
 use crate::DataError;
 
-/// LeRobot codebase versions this crate reads and writes (one parquet and one mp4 per episode).
-pub const SUPPORTED_VERSIONS: [&str; 2] = ["v2.0", "v2.1"];
+/// LeRobot codebase versions this crate reads and writes: v2.0 and v2.1 keep one parquet and one
+/// mp4 per episode; v3.0 concatenates episodes into shared files indexed by `meta/episodes/`.
+pub const SUPPORTED_VERSIONS: [&str; 3] = ["v2.0", "v2.1", "v3.0"];
 
 pub const DEFAULT_DATA_PATH: &str =
     "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
 pub const DEFAULT_VIDEO_PATH: &str =
     "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
+pub const V3_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+pub const V3_VIDEO_PATH: &str =
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+pub const V3_EPISODES_PATH: &str =
+    "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+/// LeRobot's default sizes (MB) at which shared v3.0 files roll over.
+pub const V3_DATA_FILE_SIZE_MB: f64 = 100.0;
+pub const V3_VIDEO_FILE_SIZE_MB: f64 = 200.0;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Info {
@@ -24,11 +33,17 @@ pub struct Info {
     pub total_frames: usize,
     #[serde(default)]
     pub total_tasks: usize,
-    #[serde(default)]
-    pub total_videos: usize,
-    #[serde(default)]
-    pub total_chunks: usize,
+    /// v2.x only (v3.0 does not count them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total_videos: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total_chunks: Option<usize>,
     pub chunks_size: usize,
+    /// v3.0: the sizes at which the writer starts a new shared file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_files_size_in_mb: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video_files_size_in_mb: Option<f64>,
     pub fps: f64,
     #[serde(default)]
     pub splits: BTreeMap<String, String>,
@@ -126,16 +141,11 @@ impl Info {
 
     pub fn validate(&self, path: &Path) -> Result<(), DataError> {
         if !SUPPORTED_VERSIONS.contains(&self.codebase_version.as_str()) {
-            let hint = if self.codebase_version.starts_with("v3") {
-                " (v3.0 stores many episodes per file; convert it with LeRobot's v2.1 exporter or open an issue)"
-            } else {
-                ""
-            };
             return Err(DataError::malformed(
                 path,
                 "codebase_version",
                 format!(
-                    "{} is not supported: expected one of {SUPPORTED_VERSIONS:?}{hint}",
+                    "{} is not supported: expected one of {SUPPORTED_VERSIONS:?}",
                     self.codebase_version
                 ),
             ));
@@ -154,7 +164,12 @@ impl Info {
                 "expected a positive number",
             ));
         }
-        for key in ["{episode_index", "{episode_chunk"] {
+        let keys: &[&str] = if self.is_v3() {
+            &["{chunk_index", "{file_index"]
+        } else {
+            &["{episode_index", "{episode_chunk"]
+        };
+        for key in keys {
             if !self.data_path.contains(key) {
                 return Err(DataError::malformed(
                     path,
@@ -173,6 +188,11 @@ impl Info {
         Ok(())
     }
 
+    /// Codebase v3.0: episodes share files, located through `meta/episodes/`.
+    pub fn is_v3(&self) -> bool {
+        self.codebase_version == "v3.0"
+    }
+
     /// Names of the video streams (`observation.images.*`), in sorted order.
     pub fn video_keys(&self) -> impl Iterator<Item = &str> {
         self.features
@@ -185,6 +205,22 @@ impl Info {
         episode / self.chunks_size
     }
 
+    /// v3.0: the shared data file `(chunk, file)`.
+    pub fn data_file_at(&self, chunk: usize, file: usize) -> String {
+        fill_template(&self.data_path, chunk, file, "")
+    }
+
+    /// v3.0: the shared video file `(chunk, file)` of one stream.
+    pub fn video_file_at(&self, video_key: &str, chunk: usize, file: usize) -> Option<String> {
+        Some(fill_template(
+            self.video_path.as_ref()?,
+            chunk,
+            file,
+            video_key,
+        ))
+    }
+
+    /// v2.x: the episode's own data file.
     pub fn data_file(&self, episode: usize) -> String {
         fill_template(&self.data_path, self.chunk_of(episode), episode, "")
     }
@@ -200,9 +236,10 @@ impl Info {
     }
 }
 
-/// Expands LeRobot's Python-format templates: `{episode_chunk:03d}`, `{episode_index:06d}`,
-/// `{video_key}` (any zero-padded width).
-pub fn fill_template(template: &str, chunk: usize, episode: usize, video_key: &str) -> String {
+/// Expands LeRobot's Python-format templates: `{episode_chunk:03d}` / `{chunk_index:03d}` take
+/// `chunk`, `{episode_index:06d}` / `{file_index:03d}` take `index` (v2.x name an episode's own
+/// file, v3.0 a shared file), `{video_key}` the stream (any zero-padded width).
+pub fn fill_template(template: &str, chunk: usize, index: usize, video_key: &str) -> String {
     let mut out = String::with_capacity(template.len() + 16);
     let mut rest = template;
     while let Some(open) = rest.find('{') {
@@ -219,8 +256,8 @@ pub fn fill_template(template: &str, chunk: usize, episode: usize, video_key: &s
             .parse()
             .unwrap_or(0);
         match name {
-            "episode_chunk" => out.push_str(&format!("{chunk:0width$}")),
-            "episode_index" => out.push_str(&format!("{episode:0width$}")),
+            "episode_chunk" | "chunk_index" => out.push_str(&format!("{chunk:0width$}")),
+            "episode_index" | "file_index" => out.push_str(&format!("{index:0width$}")),
             "video_key" => out.push_str(video_key),
             _ => out.push_str(&rest[open..open + close + 1]),
         }
@@ -243,6 +280,10 @@ mod tests {
         assert_eq!(
             fill_template(DEFAULT_VIDEO_PATH, 0, 7, "observation.images.ego_view"),
             "videos/chunk-000/observation.images.ego_view/episode_000007.mp4"
+        );
+        assert_eq!(
+            fill_template(V3_VIDEO_PATH, 2, 13, "observation.images.front"),
+            "videos/observation.images.front/chunk-002/file-013.mp4"
         );
     }
 

@@ -39,6 +39,8 @@ pub struct FeatureStats {
     pub std: Vec<f64>,
     /// Number of frames the statistics cover (v2.1; absent from v2.0's stats.json).
     pub count: Option<u64>,
+    /// v3.0's quantiles by key (`q01`, `q10`, `q50`, `q90`, `q99`), per dimension.
+    pub quantiles: BTreeMap<String, Vec<f64>>,
     /// Whether the arrays are stored as `[C, 1, 1]` (image statistics).
     pub image_layout: bool,
 }
@@ -78,8 +80,30 @@ impl FeatureStats {
             mean,
             std,
             count: Some(n),
+            quantiles: BTreeMap::new(),
             image_layout: false,
         }
+    }
+
+    /// Adds LeRobot v3.0's quantiles of `rows`, exact (numpy's linear interpolation between
+    /// order statistics; LeRobot itself estimates them from histograms).
+    pub fn with_quantiles<'a>(mut self, rows: impl IntoIterator<Item = &'a [f32]>) -> FeatureStats {
+        let rows: Vec<&[f32]> = rows.into_iter().collect();
+        let w = self.mean.len();
+        let mut columns: Vec<Vec<f64>> = (0..w)
+            .map(|i| rows.iter().map(|r| f64::from(r[i])).collect())
+            .collect();
+        for c in &mut columns {
+            c.sort_by(f64::total_cmp);
+        }
+        for (key, q) in QUANTILES {
+            let values = columns
+                .iter()
+                .map(|c| sorted_quantile(c.len(), q, |k| c[k]))
+                .collect();
+            self.quantiles.insert(key.to_string(), values);
+        }
+        self
     }
 
     /// Combines per-episode statistics the way LeRobot's `aggregate_stats` does: count-weighted
@@ -108,15 +132,52 @@ impl FeatureStats {
                 .map(|i| parts.iter().map(|p| pick(p)[i]).fold(init, f))
                 .collect::<Vec<f64>>()
         };
+        // Quantiles do not compose; LeRobot takes their count-weighted mean, and so does this.
+        let quantiles = first
+            .quantiles
+            .keys()
+            .filter(|k| parts.iter().all(|p| p.quantiles.contains_key(*k)))
+            .map(|k| {
+                let mut v = vec![0.0; w];
+                for p in parts {
+                    let c = p.count.unwrap_or(1) as f64;
+                    for (acc, x) in v.iter_mut().zip(&p.quantiles[k]) {
+                        *acc += x * c / total;
+                    }
+                }
+                (k.clone(), v)
+            })
+            .collect();
         Some(FeatureStats {
             min: fold(f64::INFINITY, |p| &p.min, f64::min),
             max: fold(f64::NEG_INFINITY, |p| &p.max, f64::max),
             mean,
             std: var.into_iter().map(f64::sqrt).collect(),
             count: Some(total as u64),
+            quantiles,
             image_layout: first.image_layout,
         })
     }
+}
+
+/// LeRobot v3.0's quantile keys and levels.
+pub const QUANTILES: [(&str, f64); 5] = [
+    ("q01", 0.01),
+    ("q10", 0.10),
+    ("q50", 0.50),
+    ("q90", 0.90),
+    ("q99", 0.99),
+];
+
+/// The `q` quantile of `n` sorted values read through `at`, by linear interpolation between the
+/// order statistics at `q·(n − 1)` (numpy's default).
+pub fn sorted_quantile(n: usize, q: f64, at: impl Fn(usize) -> f64) -> f64 {
+    if n == 0 {
+        return 0.0;
+    }
+    let pos = q * (n - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    at(lo) + (at(hi) - at(lo)) * (pos - lo as f64)
 }
 
 fn flatten(value: &serde_json::Value, out: &mut Vec<f64>) -> Result<(), String> {
@@ -150,7 +211,13 @@ impl<'de> Deserialize<'de> for FeatureStats {
                 }
                 "std" => stats.std = flat,
                 "count" => stats.count = flat.first().map(|&c| c as u64),
-                _ => {} // quantiles and other extras are not used here
+                q if q.len() == 3
+                    && q.starts_with('q')
+                    && q[1..].bytes().all(|b| b.is_ascii_digit()) =>
+                {
+                    stats.quantiles.insert(q.to_string(), flat);
+                }
+                _ => {} // other extras are not used here
             }
         }
         let w = stats.mean.len();
@@ -187,6 +254,9 @@ impl Serialize for FeatureStats {
         map.serialize_entry("std", &shape(&self.std))?;
         if let Some(c) = self.count {
             map.serialize_entry("count", &[c])?;
+        }
+        for (key, values) in &self.quantiles {
+            map.serialize_entry(key, &shape(values))?;
         }
         map.end()
     }

@@ -1,9 +1,12 @@
-//! LeRobot datasets, codebase v2.0 and v2.1: one parquet table and one video per stream per
-//! episode, with JSON metadata under `meta/`.
+//! LeRobot datasets. Codebase v2.0 and v2.1: one parquet table and one video per stream per
+//! episode, with JSON metadata under `meta/`. Codebase v3.0: episodes concatenated into shared
+//! parquet and MP4 files, located by the parquet tables under `meta/episodes/`.
 
 mod dataset;
 mod info;
 mod meta;
+mod meta_v3;
+mod shared_files;
 mod table;
 mod writer;
 
@@ -13,5 +16,6 @@ pub use dataset::{
 };
 pub use info::{Feature, Info, SUPPORTED_VERSIONS, fill_template};
 pub use meta::{EpisodeMeta, EpisodeStats, FeatureStats, Modality, Slice, TaskMeta};
-pub use table::{Column, Table};
+pub use meta_v3::{EpisodeLocation, VideoSpan};
+pub use table::{Column, Table, TableWriter};
 pub use writer::{DatasetSpec, DatasetWriter, EpisodeData, Version};

@@ -1,4 +1,5 @@
-//! One episode's frame table: `data/chunk-XXX/episode_YYYYYY.parquet`.
+//! Frame tables: one episode's `data/chunk-XXX/episode_YYYYYY.parquet` (v2.x), or a shared
+//! `data/chunk-XXX/file-YYY.parquet` holding consecutive episodes, one row group each (v3.0).
 //!
 //! Vector features are `fixed_size_list<float>[N]` and the index columns `int64`, as LeRobot
 //! writes them (through HF `datasets`); readers also accept variable-size lists and float64.
@@ -81,9 +82,72 @@ impl Table {
 
     pub fn read(path: &Path) -> Result<Table, DataError> {
         let file = File::open(path).map_err(|e| DataError::io(path, e))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .and_then(|b| b.build())
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| DataError::parquet(path, e))?;
+        Table::from_reader(path, builder)
+    }
+
+    /// The rows of a shared table whose int64 column `column` lies in `from..to` (v3.0's global
+    /// `index`), reading only the row groups whose statistics overlap that range.
+    pub fn read_range(path: &Path, column: &str, from: i64, to: i64) -> Result<Table, DataError> {
+        let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| DataError::parquet(path, e))?;
+        let meta = builder.metadata().clone();
+        let position = meta
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .position(|c| c.path().string() == column)
+            .ok_or_else(|| DataError::malformed(path, column, "column is missing"))?;
+        let groups: Vec<usize> = (0..meta.num_row_groups())
+            .filter(|&g| match meta.row_group(g).column(position).statistics() {
+                Some(parquet::file::statistics::Statistics::Int64(st)) => {
+                    match (st.min_opt(), st.max_opt()) {
+                        (Some(&lo), Some(&hi)) => lo < to && hi >= from,
+                        _ => true,
+                    }
+                }
+                _ => true, // no statistics: read the group and filter its rows
+            })
+            .collect();
+        let table = Table::from_reader(path, builder.with_row_groups(groups))?;
+        let values = table.ints(path, column)?;
+        let rows: Vec<usize> = (0..values.len())
+            .filter(|&r| (from..to).contains(&values[r]))
+            .collect();
+        Ok(table.select(&rows))
+    }
+
+    /// The given rows, in the given order.
+    pub fn select(&self, rows: &[usize]) -> Table {
+        let columns = self
+            .columns
+            .iter()
+            .map(|(name, column)| {
+                let column = match column {
+                    Column::Int(v) => Column::Int(rows.iter().map(|&r| v[r]).collect()),
+                    Column::Float { width, list, data } => Column::Float {
+                        width: *width,
+                        list: *list,
+                        data: rows
+                            .iter()
+                            .flat_map(|&r| data[r * width..(r + 1) * width].iter().copied())
+                            .collect(),
+                    },
+                };
+                (name.clone(), column)
+            })
+            .collect();
+        Table { columns }
+    }
+
+    fn from_reader(
+        path: &Path,
+        builder: ParquetRecordBatchReaderBuilder<File>,
+    ) -> Result<Table, DataError> {
+        let reader = builder.build().map_err(|e| DataError::parquet(path, e))?;
         let mut table = Table::default();
         for batch in reader {
             let batch = batch.map_err(|e| DataError::parquet(path, e.into()))?;
@@ -114,6 +178,16 @@ impl Table {
     /// Writes the table as SNAPPY parquet through a temporary file, so no half-written episode is
     /// ever left under its final name.
     pub fn write(&self, path: &Path) -> Result<(), DataError> {
+        let batch = self.to_batch(path)?;
+        crate::fsutil::atomic_write(path, |tmp| {
+            let mut writer = TableWriter::create(tmp, &batch)?;
+            writer.append(&batch)?;
+            writer.finish()
+        })
+    }
+
+    /// The table as one arrow batch in LeRobot's column types (`path` only names errors).
+    pub fn to_batch(&self, path: &Path) -> Result<RecordBatch, DataError> {
         let mut fields = Vec::new();
         let mut arrays: Vec<ArrayRef> = Vec::new();
         for (name, column) in &self.columns {
@@ -147,21 +221,51 @@ impl Table {
             arrays.push(array);
         }
         let schema = Arc::new(Schema::new(fields));
-        let batch = RecordBatch::try_new(schema.clone(), arrays)
-            .map_err(|e| DataError::parquet(path, e.into()))?;
+        RecordBatch::try_new(schema, arrays).map_err(|e| DataError::parquet(path, e.into()))
+    }
+}
+
+/// A parquet file written batch by batch, one row group per batch (LeRobot v3.0 writes one row
+/// group per episode, so a reader of one episode can skip the others).
+pub struct TableWriter {
+    path: std::path::PathBuf,
+    writer: ArrowWriter<File>,
+}
+
+impl TableWriter {
+    /// Creates `path` with `batch`'s schema (nothing of `batch` is written yet).
+    pub fn create(path: &Path, batch: &RecordBatch) -> Result<TableWriter, DataError> {
+        let file = File::create(path).map_err(|e| DataError::io(path, e))?;
         let props = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .build();
-        crate::fsutil::atomic_write(path, |tmp| {
-            let file = File::create(tmp).map_err(|e| DataError::io(tmp, e))?;
-            let mut writer = ArrowWriter::try_new(file, schema, Some(props))
-                .map_err(|e| DataError::parquet(path, e))?;
-            writer
-                .write(&batch)
-                .map_err(|e| DataError::parquet(path, e))?;
-            writer.close().map_err(|e| DataError::parquet(path, e))?;
-            Ok(())
+        let writer = ArrowWriter::try_new(file, batch.schema(), Some(props))
+            .map_err(|e| DataError::parquet(path, e))?;
+        Ok(TableWriter {
+            path: path.to_path_buf(),
+            writer,
         })
+    }
+
+    /// Writes `batch` as one row group.
+    pub fn append(&mut self, batch: &RecordBatch) -> Result<(), DataError> {
+        let path = &self.path;
+        self.writer
+            .write(batch)
+            .and_then(|()| self.writer.flush())
+            .map_err(|e| DataError::parquet(path, e))
+    }
+
+    /// Bytes written so far.
+    pub fn bytes(&self) -> usize {
+        self.writer.bytes_written()
+    }
+
+    pub fn finish(self) -> Result<(), DataError> {
+        self.writer
+            .close()
+            .map(|_| ())
+            .map_err(|e| DataError::parquet(&self.path, e))
     }
 }
 

@@ -63,6 +63,7 @@ pub fn tiny_normalizers() -> Result<Vec<Normalizer>, WmError> {
                 mean: vec![0.0; n],
                 std: vec![1.0; n],
                 count: None,
+                quantiles: Default::default(),
                 image_layout: false,
             };
             Normalizer::from_stats(
