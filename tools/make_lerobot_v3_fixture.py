@@ -1,12 +1,14 @@
 """LeRobot v3.0 both ways, with LeRobot itself.
 
-1. `make`: writes a small v3.0 dataset through LeRobot's public recording API
-   (`LeRobotDataset.create` / `add_frame` / `save_episode` / `finalize`) under
-   `data/tests/data/lerobot_v30_arm/`, plus `lerobot_v30_arm_expected.json`: every row's state
-   and action, each episode's task, and PyAV's decoding of every frame (8×8-pixel block means).
-   5 episodes of different lengths, two tasks, two H.264 cameras (`vcodec="h264"`: libx264 with
-   B-frames); the video size limit is lowered so the cameras' shared files roll over after a few
-   episodes, at different episodes for the two cameras.
+1. `make`: writes two small v3.0 datasets through LeRobot's public recording API
+   (`LeRobotDataset.create` / `add_frame` / `save_episode` / `finalize`) under `data/tests/data/`,
+   each with `<name>_expected.json`: every row's state and action, each episode's task, and
+   PyAV's decoding of every frame (8×8-pixel block means of the RGB, sha256 of the yuv420p
+   planes). `lerobot_v30_arm`: 5 episodes of different lengths, two tasks, two H.264 cameras
+   (`vcodec="h264"`: libx264 with B-frames). `lerobot_v30_arm_av1`: 4 episodes, one camera in
+   LeRobot's default codec (SVT-AV1, decoded by PyAV with libdav1d). The video size limit is
+   lowered so the shared files roll over after a few episodes (at different episodes for the
+   two H.264 cameras).
 2. `--check DATASET --inspected DIR --episode N`: loads a dataset our writer produced with
    LeRobot's `LeRobotDataset` and compares it with what our reader shows, where DIR comes from
    `wmunit data inspect DATASET --episode N --frames DIR`: every episode's length and task, the
@@ -65,41 +67,54 @@ def block_means(frame):
 
 
 def decode_all(path):
+    """PyAV's decoding (libdav1d for AV1, libavcodec for H.264): RGB frames and the sha256 of
+    each picture's yuv420p planes (Y, U, V tightly packed)."""
+    import hashlib
+
     import av
 
+    rgb, yuv = [], []
     with av.open(str(path)) as c:
-        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        for f in c.decode(video=0):
+            rgb.append(f.to_ndarray(format="rgb24"))
+            planes = b"".join(
+                bytes(np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:, : p.width].tobytes())
+                for p in f.planes
+            )
+            yuv.append(hashlib.sha256(planes).hexdigest())
+    return rgb, yuv
 
 
-def make():
+def make_dataset(name, vcodec, cameras, lengths, limit_mb):
+    """One dataset written by LeRobot, and what a reader must recover from it."""
     import torch  # noqa: F401  (LeRobot needs it; imported here so --help works without it)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    root = OUT / NAME
+    root = OUT / name
     if root.exists():
         shutil.rmtree(root)
     features = {
         "observation.state": {"dtype": "float32", "shape": (6,), "names": NAMES},
         "action": {"dtype": "float32", "shape": (6,), "names": NAMES},
     }
-    for key in CAMERAS:
+    for key in cameras:
         features[key] = {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]}
     ds = LeRobotDataset.create(
-        repo_id=f"wmunit/{NAME}", fps=FPS, features=features, root=root, robot_type="generic_arm",
-        vcodec="h264", video_backend="pyav",
+        repo_id=f"wmunit/{name}", fps=FPS, features=features, root=root, robot_type="generic_arm",
+        vcodec=vcodec, video_backend="pyav",
     )
-    # A few kB per episode and camera: the limit makes both cameras roll over part way.
-    ds.meta.info["video_files_size_in_mb"] = 0.008
+    # A few kB per episode and camera: the limit makes the cameras' files roll over part way.
+    ds.meta.info["video_files_size_in_mb"] = limit_mb
     rng = np.random.default_rng(3)
-    expected = {"fps": FPS, "episodes": []}
-    for ep, n in enumerate(LENGTHS):
+    expected = {"fps": FPS, "vcodec": vcodec, "episodes": []}
+    for ep, n in enumerate(lengths):
         state = np.cumsum(rng.normal(0, 0.05, (n, 6)), axis=0).astype(np.float32)
         action = np.concatenate([state[1:], state[-1:]], axis=0)
-        videos = [frames(c, ep, n) for c in range(len(CAMERAS))]
+        videos = [frames(c, ep, n) for c in range(len(cameras))]
         task = TASKS[ep % 2]
         for i in range(n):
             frame = {"observation.state": state[i], "action": action[i], "task": task}
-            for c, key in enumerate(CAMERAS):
+            for c, key in enumerate(cameras):
                 frame[key] = videos[c][i]
             ds.add_frame(frame)
         ds.save_episode()
@@ -116,20 +131,29 @@ def make():
     for row in meta:
         e = row["episode_index"]
         out = expected["episodes"][e]
-        out["blocks"] = {}
-        for key in CAMERAS:
+        out["blocks"], out["yuv_sha256"] = {}, {}
+        for key in cameras:
             c, f = row[f"videos/{key}/chunk_index"], row[f"videos/{key}/file_index"]
             start = round(row[f"videos/{key}/from_timestamp"] * FPS)
             path = root / f"videos/{key}/chunk-{c:03d}/file-{f:03d}.mp4"
-            decoded = decode_all(path)[start : start + out["length"]]
-            assert len(decoded) == out["length"], (e, key, len(decoded))
-            out["blocks"][key] = [block_means(d) for d in decoded]
+            rgb, yuv = decode_all(path)
+            rgb, yuv = rgb[start : start + out["length"]], yuv[start : start + out["length"]]
+            assert len(rgb) == out["length"], (e, key, len(rgb))
+            out["blocks"][key] = [block_means(d) for d in rgb]
+            out["yuv_sha256"][key] = yuv
             layout.setdefault(key, []).append((c, f))
     for key, files in layout.items():
         assert len(set(files)) > 1 and len(set(files)) < len(files), (key, files)
-    assert layout[CAMERAS[0]] != layout[CAMERAS[1]], layout
-    (OUT / f"{NAME}_expected.json").write_text(json.dumps(expected))
+    (OUT / f"{name}_expected.json").write_text(json.dumps(expected))
     print(f"wrote {root}; video files per episode: {layout}")
+    return layout
+
+
+def make():
+    layout = make_dataset(NAME, "h264", CAMERAS, LENGTHS, 0.008)
+    assert layout[CAMERAS[0]] != layout[CAMERAS[1]], layout
+    # LeRobot's default codec: SVT-AV1 (crf 30, keyframe every 2 frames, preset 12).
+    make_dataset(NAME + "_av1", "libsvtav1", CAMERAS[:1], LENGTHS[:4], 0.007)
 
 
 def check(dataset, inspected, episode):

@@ -114,26 +114,16 @@ fn h264_camera_aligns_with_the_reference_decoder() {
 }
 
 #[test]
-fn av1_camera_needs_ffmpeg_and_says_so() {
+fn av1_camera_decodes_in_process_like_pyav() {
+    // No ffmpeg needed: rav1d decodes LeRobot's AV1 inside the process.
     let (ds, expected) = fixture();
     let key = "observation.images.side_av1";
     let ep = ds.episode(0).unwrap();
-    match ds.frames(&ep, key) {
-        Ok(frames) => {
-            // ffmpeg is installed: the frames must match PyAV's decode.
-            let means = floats(&expected["episodes"][0]["frame_means"][key]);
-            for (f, m) in frames.iter().zip(&means) {
-                let ours =
-                    f.as_raw().iter().map(|&v| f64::from(v)).sum::<f64>() / f.as_raw().len() as f64;
-                assert!((ours - m).abs() < 1.5);
-            }
-        }
-        Err(e) => {
-            let e = e.to_string();
-            assert!(
-                e.contains("ffmpeg") && e.contains("episode_000000.mp4"),
-                "{e}"
-            );
-        }
+    let frames = ds.frames(&ep, key).unwrap();
+    let means = floats(&expected["episodes"][0]["frame_means"][key]);
+    assert_eq!(frames.len(), means.len());
+    for (t, (f, m)) in frames.iter().zip(&means).enumerate() {
+        let ours = f.as_raw().iter().map(|&v| f64::from(v)).sum::<f64>() / f.as_raw().len() as f64;
+        assert!((ours - m).abs() < 1.5, "frame {t}: mean {ours:.2} vs PyAV {m:.2}");
     }
 }

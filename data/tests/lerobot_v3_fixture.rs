@@ -7,15 +7,21 @@
 
 use std::path::PathBuf;
 
+use sha2::{Digest, Sha256};
 use wmunit_data::LeRobotDataset;
+use wmunit_video::read_mp4_yuv420;
 
 const CAMERAS: [&str; 2] = ["observation.images.front", "observation.images.wrist"];
 
-fn fixture() -> (LeRobotDataset, serde_json::Value) {
+fn open(name: &str) -> (LeRobotDataset, serde_json::Value) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data");
-    let ds = LeRobotDataset::open(&dir.join("lerobot_v30_arm")).unwrap();
-    let expected = std::fs::read_to_string(dir.join("lerobot_v30_arm_expected.json")).unwrap();
+    let ds = LeRobotDataset::open(&dir.join(name)).unwrap();
+    let expected = std::fs::read_to_string(dir.join(format!("{name}_expected.json"))).unwrap();
     (ds, serde_json::from_str(&expected).unwrap())
+}
+
+fn fixture() -> (LeRobotDataset, serde_json::Value) {
+    open("lerobot_v30_arm")
 }
 
 fn rows(v: &serde_json::Value) -> Vec<f32> {
@@ -63,31 +69,26 @@ fn episodes_tasks_and_rows_are_lerobots() {
     assert!(ds.stats[CAMERAS[0]].image_layout);
 }
 
-#[test]
-fn frames_match_pyav_in_shared_rolled_over_files() {
-    let (ds, expected) = fixture();
-    // The fixture's point: several episodes per file, and files rolling over per camera.
-    for key in CAMERAS {
+/// Every episode's frames of `cameras` against PyAV's: 8×8 block means of the RGB within the
+/// YUV→RGB rounding difference, and (with `exact_yuv`) the decoded planes bit-equal.
+fn frames_match_pyav(ds: &LeRobotDataset, expected: &serde_json::Value, cameras: &[&str], exact_yuv: bool) {
+    // The fixtures' point: several episodes per file, and files rolling over.
+    for key in cameras {
         let files: std::collections::BTreeSet<_> = ds
             .locations
             .values()
-            .map(|l| (l.videos[key].chunk, l.videos[key].file))
+            .map(|l| (l.videos[*key].chunk, l.videos[*key].file))
             .collect();
-        assert!(
-            files.len() > 1 && files.len() < ds.len(),
-            "{key}: {files:?}"
-        );
+        assert!(files.len() > 1 && files.len() < ds.len(), "{key}: {files:?}");
     }
     let (mut worst, mut total, mut cells): (f64, f64, usize) = (0.0, 0.0, 0);
     for (e, want) in expected["episodes"].as_array().unwrap().iter().enumerate() {
         let ep = ds.episode(e).unwrap();
-        for key in CAMERAS {
+        for &key in cameras {
             let frames = ds.frames(&ep, key).unwrap();
             let blocks = want["blocks"][key].as_array().unwrap();
             assert_eq!(frames.len(), blocks.len());
             for (t, (frame, block)) in frames.iter().zip(blocks).enumerate() {
-                // 8×8 block means of our decoding against PyAV's (libavcodec's H.264, its own
-                // YUV→RGB): equal pictures up to the colour conversion's rounding.
                 for (by, row) in block.as_array().unwrap().iter().enumerate() {
                     for (bx, cell) in row.as_array().unwrap().iter().enumerate() {
                         for c in 0..3 {
@@ -99,14 +100,23 @@ fn frames_match_pyav_in_shared_rolled_over_files() {
                                 }
                             }
                             let d = (sum / 64.0 - cell[c].as_f64().unwrap()).abs();
-                            assert!(
-                                d < 3.0,
-                                "episode {e} {key} frame {t} block ({bx}, {by}): {d:.2}"
-                            );
+                            assert!(d < 3.0, "episode {e} {key} frame {t} block ({bx}, {by}): {d:.2}");
                             worst = worst.max(d);
                             (total, cells) = (total + d, cells + 1);
                         }
                     }
+                }
+            }
+            if exact_yuv {
+                // The decoder's own output, bit for bit: rav1d against libdav1d.
+                let span = ds.locations[&e].videos[key];
+                let path = ds.video_path(e, key).unwrap();
+                let start = (span.from_timestamp * ds.info.fps).round() as usize;
+                let planes = read_mp4_yuv420(&path, start + frames.len()).unwrap();
+                let hashes = want["yuv_sha256"][key].as_array().unwrap();
+                for (t, h) in hashes.iter().enumerate() {
+                    let ours = format!("{:x}", Sha256::digest(&planes[start + t]));
+                    assert_eq!(ours, h.as_str().unwrap(), "episode {e} {key} frame {t}: planes differ");
                 }
             }
         }
@@ -115,4 +125,23 @@ fn frames_match_pyav_in_shared_rolled_over_files() {
     eprintln!("block-mean difference from PyAV: mean {mean:.3}, largest {worst:.3} levels");
     // The same bound as the video crate's own check against ffmpeg (its YUV→RGB rounds differently).
     assert!(mean < 1.5, "mean difference {mean:.3} levels");
+}
+
+#[test]
+fn frames_match_pyav_in_shared_rolled_over_files() {
+    // libx264 with B-frames, decoded from the last closed group's keyframe.
+    let (ds, expected) = fixture();
+    frames_match_pyav(&ds, &expected, &CAMERAS, false);
+}
+
+#[test]
+fn av1_decodes_in_process_bit_equal_to_libdav1d() {
+    // LeRobot's default codec (SVT-AV1), in shared files, without any ffmpeg.
+    let (ds, expected) = open("lerobot_v30_arm_av1");
+    assert_eq!(expected["vcodec"], "libsvtav1");
+    for (e, want) in expected["episodes"].as_array().unwrap().iter().enumerate() {
+        let ep = ds.episode(e).unwrap();
+        assert_eq!(ep.state, rows(&want["state"]), "episode {e} state");
+    }
+    frames_match_pyav(&ds, &expected, &CAMERAS[..1], true);
 }

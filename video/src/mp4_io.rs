@@ -1,4 +1,5 @@
-//! MP4 with H.264 video through OpenH264. Other codecs in MP4 go to `ffmpeg` when present.
+//! MP4 with H.264 video through OpenH264 and AV1 through rav1d (`wmunit-av1`), both
+//! in-process. Other codecs in MP4 go to `ffmpeg` when present.
 
 use crate::{Frame, Video, VideoError, ffmpeg};
 use openh264::OpenH264API;
@@ -12,7 +13,7 @@ use std::path::Path;
 
 const START_CODE: [u8; 4] = [0, 0, 0, 1];
 
-/// What the H.264 reader found in an MP4 file.
+/// What the MP4 reader found in a file.
 enum H264Track {
     Avc {
         track_id: u32,
@@ -24,39 +25,73 @@ enum H264Track {
         /// order)`, in increasing order; sample 1 is always one.
         entry_points: Vec<(u32, usize)>,
     },
-    /// Not H.264: the message names the codec for the ffmpeg fallback.
+    /// An `av01` track (which the mp4 crate leaves untyped): known by its first sample,
+    /// which starts with a sequence header OBU.
+    Av1 {
+        track_id: u32,
+        fps: f64,
+        sample_count: u32,
+        entry_points: Vec<(u32, usize)>,
+        /// The first sample's sequence header, sent before a later keyframe that lacks one.
+        sequence_header: Vec<u8>,
+    },
+    /// Neither: the message names the codec for the ffmpeg fallback.
     Other(String),
 }
 
 fn open(path: &Path) -> Result<(mp4::Mp4Reader<BufReader<std::fs::File>>, H264Track), VideoError> {
     let file = std::fs::File::open(path).map_err(|e| VideoError::io(path, e))?;
     let size = file.metadata().map_err(|e| VideoError::io(path, e))?.len();
-    let reader = mp4::Mp4Reader::read_header(BufReader::new(file), size)
+    let mut reader = mp4::Mp4Reader::read_header(BufReader::new(file), size)
         .map_err(|e| VideoError::invalid(path, format!("not a readable MP4 file: {e}")))?;
-    let video_track = reader
-        .tracks()
-        .values()
-        .find(|t| t.track_type().is_ok_and(|k| k == mp4::TrackType::Video));
+    // Sample entries the mp4 crate does not know (e.g. av01) leave the track untyped, so a
+    // video track is also one whose handler is `vide`.
+    let video_track = reader.tracks().values().find(|t| {
+        t.track_type().is_ok_and(|k| k == mp4::TrackType::Video)
+            || t.trak.mdia.hdlr.handler_type.to_string() == "vide"
+    });
     let Some(track) = video_track else {
-        // Sample entries the mp4 crate does not know (e.g. av01) leave the track untyped.
         return Ok((
             reader,
-            H264Track::Other("an MP4 whose video codec is not H.264".into()),
-        ));
-    };
-    let Some(avc1) = track.trak.mdia.minf.stbl.stsd.avc1.as_ref() else {
-        let codec = track
-            .box_type()
-            .map(|b| b.to_string())
-            .unwrap_or_else(|_| "unknown".into());
-        return Ok((
-            reader,
-            H264Track::Other(format!("MP4 video with codec `{codec}`")),
+            H264Track::Other("an MP4 without a video track".into()),
         ));
     };
     let fps = match track.frame_rate() {
         f if f.is_finite() && f > 0.0 => f,
         _ => Video::DEFAULT_FPS,
+    };
+    let Some(avc1) = track.trak.mdia.minf.stbl.stsd.avc1.as_ref() else {
+        let (track_id, sample_count) = (track.track_id(), track.sample_count());
+        let entry_points = entry_points(track);
+        let first = if sample_count > 0 {
+            reader.read_sample(track_id, 1).ok().flatten()
+        } else {
+            None
+        };
+        if let Some(first) = first
+            && wmunit_av1::starts_with_sequence_header(&first.bytes)
+            && let Some(header) = wmunit_av1::sequence_header_obu(&first.bytes)
+        {
+            let sequence_header = header.to_vec();
+            return Ok((
+                reader,
+                H264Track::Av1 {
+                    track_id,
+                    fps,
+                    sample_count,
+                    entry_points,
+                    sequence_header,
+                },
+            ));
+        }
+        let track = reader.tracks().get(&track_id);
+        let codec = track
+            .and_then(|t| t.box_type().ok())
+            .map_or_else(|| "unknown".to_string(), |b| b.to_string());
+        return Ok((
+            reader,
+            H264Track::Other(format!("MP4 video with codec `{codec}`")),
+        ));
     };
     let mut parameter_sets = Vec::new();
     for nal in avc1
@@ -233,6 +268,17 @@ pub(crate) fn read_range(path: &Path, start: usize, count: usize) -> Result<Vide
         Some(fps) => Video::new(frames, fps).map_err(|e| VideoError::invalid(path, e)),
         None => match open(path)?.1 {
             H264Track::Other(what) => Ok(ffmpeg::read(path, &what)?.range(start, count)),
+            H264Track::Av1 { .. } => {
+                let mut frames = Vec::new();
+                let fps = decode_av1(path, start, count, &mut |pic| {
+                    let rgb = pic.to_rgb();
+                    frames.push(
+                        Frame::from_raw(pic.width as u32, pic.height as u32, rgb)
+                            .unwrap_or_default(),
+                    );
+                })?;
+                Video::new(frames, fps).map_err(|e| VideoError::invalid(path, e))
+            }
             H264Track::Avc { .. } => Err(VideoError::invalid(
                 path,
                 "unreachable: H.264 track not decoded",
@@ -241,9 +287,76 @@ pub(crate) fn read_range(path: &Path, start: usize, count: usize) -> Result<Vide
     }
 }
 
+/// Decodes up to `max_frames` pictures of an AV1 MP4 from picture `start` on, starting at the
+/// last keyframe at or before it (with the stream's sequence header in front when the keyframe's
+/// sample does not carry one). Returns the frame rate.
+fn decode_av1(
+    path: &Path,
+    start: usize,
+    max_frames: usize,
+    sink: &mut dyn FnMut(wmunit_av1::Picture),
+) -> Result<f64, VideoError> {
+    let (mut reader, info) = open(path)?;
+    let H264Track::Av1 {
+        track_id,
+        fps,
+        sample_count,
+        entry_points,
+        sequence_header,
+    } = info
+    else {
+        return Err(VideoError::invalid(path, "not an AV1 MP4"));
+    };
+    let (first_sample, first_picture) = entry_points
+        .iter()
+        .copied()
+        .take_while(|&(_, picture)| picture <= start)
+        .last()
+        .unwrap_or((1, 0));
+    let mut to_skip = start - first_picture;
+    let mut produced = 0;
+    let mut decoder = wmunit_av1::Av1Decoder::new().map_err(|e| VideoError::invalid(path, e))?;
+    let mut emit = |pictures: Vec<wmunit_av1::Picture>, produced: &mut usize| {
+        for pic in pictures {
+            if to_skip > 0 {
+                to_skip -= 1;
+            } else if *produced < max_frames {
+                sink(pic);
+                *produced += 1;
+            }
+        }
+    };
+    for sample_id in first_sample..=sample_count {
+        if produced >= max_frames {
+            return Ok(fps);
+        }
+        let sample = reader
+            .read_sample(track_id, sample_id)
+            .map_err(|e| {
+                VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)"))
+            })?
+            .ok_or_else(|| {
+                VideoError::invalid(path, format!("sample {sample_id} is missing (truncated file?)"))
+            })?;
+        let mut bytes = sample.bytes.to_vec();
+        if sample_id == first_sample && !wmunit_av1::starts_with_sequence_header(&bytes) {
+            bytes.splice(0..0, sequence_header.iter().copied());
+        }
+        let pictures = decoder.decode(&bytes).map_err(|e| {
+            VideoError::invalid(path, format!("sample {sample_id}: {e}"))
+        })?;
+        emit(pictures, &mut produced);
+    }
+    let rest = decoder
+        .flush()
+        .map_err(|e| VideoError::invalid(path, format!("at the end: {e}")))?;
+    emit(rest, &mut produced);
+    Ok(fps)
+}
+
 /// The decoded 4:2:0 planes of one picture, tightly packed: Y (`w·h`), then U and V
-/// (`⌈w/2⌉·⌈h/2⌉` each). These are bit-exact decoder output, the target any conforming H.264
-/// decoder reproduces.
+/// (`⌈w/2⌉·⌈h/2⌉` each), of an H.264 or AV1 MP4. These are bit-exact decoder output, the target
+/// any conforming decoder reproduces.
 pub fn read_mp4_yuv420(path: &Path, max_frames: usize) -> Result<Vec<Vec<u8>>, VideoError> {
     let mut out = Vec::new();
     let decoded = decode(path, 0, max_frames, &mut |yuv| {
@@ -263,7 +376,10 @@ pub fn read_mp4_yuv420(path: &Path, max_frames: usize) -> Result<Vec<Vec<u8>>, V
     })?;
     match decoded {
         Some(_) => Ok(out),
-        None => Err(VideoError::invalid(path, "not an H.264 MP4")),
+        None => {
+            decode_av1(path, 0, max_frames, &mut |pic| out.push(pic.yuv420()))?;
+            Ok(out)
+        }
     }
 }
 
