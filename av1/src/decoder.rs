@@ -35,7 +35,12 @@ impl Av1Decoder {
         let mut ctx: Option<Dav1dContext> = None;
         // SAFETY: both pointers are valid for the call; on success `ctx` holds a context that
         // `Drop` closes exactly once.
-        let rc = unsafe { dav1d_open(Some(NonNull::from(&mut ctx)), Some(NonNull::from(&mut settings))) };
+        let rc = unsafe {
+            dav1d_open(
+                Some(NonNull::from(&mut ctx)),
+                Some(NonNull::from(&mut settings)),
+            )
+        };
         if rc.0 != 0 || ctx.is_none() {
             return Err(format!("rav1d could not start a decoder (error {})", rc.0));
         }
@@ -117,7 +122,9 @@ fn copy_picture(pic: &Dav1dPicture) -> Result<Picture, String> {
     }
     let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
     let plane = |i: usize, stride: isize, pw: usize, ph: usize| -> Result<Vec<u8>, String> {
-        let base = pic.data[i].ok_or("AV1 picture without planes")?.cast::<u8>();
+        let base = pic.data[i]
+            .ok_or("AV1 picture without planes")?
+            .cast::<u8>();
         let mut v = Vec::with_capacity(pw * ph);
         for row in 0..ph {
             // SAFETY: dav1d's plane `i` holds `ph` rows of at least `pw` bytes, `stride` bytes

@@ -87,6 +87,10 @@ mod tests {
         assert_eq!(&pic(235, 128, 128).to_rgb()[..3], &[255, 255, 255]);
         // BT.601 limited-range red is (81.48, 90.26, 240) before rounding to levels.
         let red = pic(81, 90, 240).to_rgb();
-        assert!(red[0] >= 254 && red[1] <= 1 && red[2] <= 1, "{:?}", &red[..3]);
+        assert!(
+            red[0] >= 254 && red[1] <= 1 && red[2] <= 1,
+            "{:?}",
+            &red[..3]
+        );
     }
 }

@@ -124,6 +124,9 @@ fn av1_camera_decodes_in_process_like_pyav() {
     assert_eq!(frames.len(), means.len());
     for (t, (f, m)) in frames.iter().zip(&means).enumerate() {
         let ours = f.as_raw().iter().map(|&v| f64::from(v)).sum::<f64>() / f.as_raw().len() as f64;
-        assert!((ours - m).abs() < 1.5, "frame {t}: mean {ours:.2} vs PyAV {m:.2}");
+        assert!(
+            (ours - m).abs() < 1.5,
+            "frame {t}: mean {ours:.2} vs PyAV {m:.2}"
+        );
     }
 }

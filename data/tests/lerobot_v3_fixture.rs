@@ -71,7 +71,12 @@ fn episodes_tasks_and_rows_are_lerobots() {
 
 /// Every episode's frames of `cameras` against PyAV's: 8×8 block means of the RGB within the
 /// YUV→RGB rounding difference, and (with `exact_yuv`) the decoded planes bit-equal.
-fn frames_match_pyav(ds: &LeRobotDataset, expected: &serde_json::Value, cameras: &[&str], exact_yuv: bool) {
+fn frames_match_pyav(
+    ds: &LeRobotDataset,
+    expected: &serde_json::Value,
+    cameras: &[&str],
+    exact_yuv: bool,
+) {
     // The fixtures' point: several episodes per file, and files rolling over.
     for key in cameras {
         let files: std::collections::BTreeSet<_> = ds
@@ -79,7 +84,10 @@ fn frames_match_pyav(ds: &LeRobotDataset, expected: &serde_json::Value, cameras:
             .values()
             .map(|l| (l.videos[*key].chunk, l.videos[*key].file))
             .collect();
-        assert!(files.len() > 1 && files.len() < ds.len(), "{key}: {files:?}");
+        assert!(
+            files.len() > 1 && files.len() < ds.len(),
+            "{key}: {files:?}"
+        );
     }
     let (mut worst, mut total, mut cells): (f64, f64, usize) = (0.0, 0.0, 0);
     for (e, want) in expected["episodes"].as_array().unwrap().iter().enumerate() {
@@ -100,7 +108,10 @@ fn frames_match_pyav(ds: &LeRobotDataset, expected: &serde_json::Value, cameras:
                                 }
                             }
                             let d = (sum / 64.0 - cell[c].as_f64().unwrap()).abs();
-                            assert!(d < 3.0, "episode {e} {key} frame {t} block ({bx}, {by}): {d:.2}");
+                            assert!(
+                                d < 3.0,
+                                "episode {e} {key} frame {t} block ({bx}, {by}): {d:.2}"
+                            );
                             worst = worst.max(d);
                             (total, cells) = (total + d, cells + 1);
                         }
@@ -116,7 +127,11 @@ fn frames_match_pyav(ds: &LeRobotDataset, expected: &serde_json::Value, cameras:
                 let hashes = want["yuv_sha256"][key].as_array().unwrap();
                 for (t, h) in hashes.iter().enumerate() {
                     let ours = format!("{:x}", Sha256::digest(&planes[start + t]));
-                    assert_eq!(ours, h.as_str().unwrap(), "episode {e} {key} frame {t}: planes differ");
+                    assert_eq!(
+                        ours,
+                        h.as_str().unwrap(),
+                        "episode {e} {key} frame {t}: planes differ"
+                    );
                 }
             }
         }

@@ -14,7 +14,7 @@ pub(crate) fn read(path: &Path, what: &str) -> Result<Video, VideoError> {
             path,
             format!(
                 "{what} needs an `ffmpeg` executable (not found on PATH; set WMUNIT_FFMPEG to its path). \
-                 H.264 MP4, GIF and PNG folders need none."
+                 H.264 and AV1 MP4, GIF and PNG folders need none."
             ),
         ));
     }

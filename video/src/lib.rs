@@ -6,9 +6,11 @@
 //!   system package is needed);
 //! - animated GIF;
 //! - a folder of PNG (or JPEG) frames, ordered by the numbers in their names;
-//! - a single PNG/JPEG image (a one-frame video).
+//! - a single PNG/JPEG image (a one-frame video);
+//! - (read only) MP4 with AV1 video, LeRobot's default codec, decoded in-process by rav1d
+//!   (`wmunit-av1`).
 //!
-//! Other containers and codecs (AV1 or HEVC MP4, MKV, WebM, AVI) are decoded through an `ffmpeg`
+//! Other containers and codecs (HEVC or VP9 MP4, MKV, WebM, AVI) are decoded through an `ffmpeg`
 //! executable when one is on `PATH`; without it the error names the codec and says so.
 
 mod error;

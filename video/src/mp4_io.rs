@@ -194,44 +194,19 @@ fn decode(
     else {
         return Ok(None);
     };
-    let (first_sample, first_picture) = entry_points
-        .iter()
-        .copied()
-        .take_while(|&(_, picture)| picture <= start)
-        .last()
-        .unwrap_or((1, 0));
-    let mut to_skip = start - first_picture;
+    let (first_sample, mut window) = Window::starting(&entry_points, start, max_frames);
     // No flush after each packet: with B-frames (High profile, e.g. libx264 defaults) an early
     // flush breaks the decoder's reordering; the remaining pictures are flushed at the end.
     let config = openh264::decoder::DecoderConfig::new()
         .flush_after_decode(openh264::decoder::Flush::NoFlush);
     let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config)
         .map_err(|e| VideoError::invalid(path, format!("OpenH264 decoder: {e}")))?;
-    let mut produced = 0;
     let mut packet = Vec::new();
-    let mut emit = |yuv: &openh264::decoder::DecodedYUV<'_>, produced: &mut usize| {
-        if to_skip > 0 {
-            to_skip -= 1;
-        } else if *produced < max_frames {
-            sink(yuv);
-            *produced += 1;
-        }
-    };
     for sample_id in first_sample..=sample_count {
-        if produced >= max_frames {
+        if window.full() {
             return Ok(Some(fps));
         }
-        let sample = reader
-            .read_sample(track_id, sample_id)
-            .map_err(|e| {
-                VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)"))
-            })?
-            .ok_or_else(|| {
-                VideoError::invalid(
-                    path,
-                    format!("sample {sample_id} is missing (truncated file?)"),
-                )
-            })?;
+        let sample = read_sample(&mut reader, path, track_id, sample_id)?;
         packet.clear();
         if sample_id == first_sample {
             packet.extend_from_slice(&parameter_sets);
@@ -244,17 +219,83 @@ fn decode(
                 format!("H.264 decoding failed at sample {sample_id}: {e}"),
             )
         })?;
-        if let Some(yuv) = decoded {
-            emit(&yuv, &mut produced);
+        if let Some(yuv) = decoded
+            && window.keep()
+        {
+            sink(&yuv);
         }
     }
     let rest = decoder
         .flush_remaining()
         .map_err(|e| VideoError::invalid(path, format!("H.264 decoding failed at the end: {e}")))?;
     for yuv in &rest {
-        emit(yuv, &mut produced);
+        if window.keep() {
+            sink(yuv);
+        }
     }
     Ok(Some(fps))
+}
+
+/// Which decoded pictures a range read keeps: `skip` pictures dropped, then up to `max` kept.
+struct Window {
+    skip: usize,
+    kept: usize,
+    max: usize,
+}
+
+impl Window {
+    /// Decoding starts at the last entry point whose picture is at or before `start`; returns
+    /// its sample and the window over what that decoding produces.
+    fn starting(entry_points: &[(u32, usize)], start: usize, max: usize) -> (u32, Window) {
+        let (sample, picture) = entry_points
+            .iter()
+            .copied()
+            .take_while(|&(_, picture)| picture <= start)
+            .last()
+            .unwrap_or((1, 0));
+        let window = Window {
+            skip: start - picture,
+            kept: 0,
+            max,
+        };
+        (sample, window)
+    }
+
+    /// Whether to keep the next decoded picture.
+    fn keep(&mut self) -> bool {
+        if self.skip > 0 {
+            self.skip -= 1;
+            false
+        } else if self.kept < self.max {
+            self.kept += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    fn full(&self) -> bool {
+        self.kept >= self.max
+    }
+}
+
+fn read_sample(
+    reader: &mut mp4::Mp4Reader<BufReader<std::fs::File>>,
+    path: &Path,
+    track_id: u32,
+    sample_id: u32,
+) -> Result<mp4::Mp4Sample, VideoError> {
+    reader
+        .read_sample(track_id, sample_id)
+        .map_err(|e| {
+            VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)"))
+        })?
+        .ok_or_else(|| {
+            VideoError::invalid(
+                path,
+                format!("sample {sample_id} is missing (truncated file?)"),
+            )
+        })
 }
 
 pub(crate) fn read(path: &Path) -> Result<Video, VideoError> {
@@ -307,50 +348,33 @@ fn decode_av1(
     else {
         return Err(VideoError::invalid(path, "not an AV1 MP4"));
     };
-    let (first_sample, first_picture) = entry_points
-        .iter()
-        .copied()
-        .take_while(|&(_, picture)| picture <= start)
-        .last()
-        .unwrap_or((1, 0));
-    let mut to_skip = start - first_picture;
-    let mut produced = 0;
+    let (first_sample, mut window) = Window::starting(&entry_points, start, max_frames);
     let mut decoder = wmunit_av1::Av1Decoder::new().map_err(|e| VideoError::invalid(path, e))?;
-    let mut emit = |pictures: Vec<wmunit_av1::Picture>, produced: &mut usize| {
+    let mut emit = |pictures: Vec<wmunit_av1::Picture>, window: &mut Window| {
         for pic in pictures {
-            if to_skip > 0 {
-                to_skip -= 1;
-            } else if *produced < max_frames {
+            if window.keep() {
                 sink(pic);
-                *produced += 1;
             }
         }
     };
     for sample_id in first_sample..=sample_count {
-        if produced >= max_frames {
+        if window.full() {
             return Ok(fps);
         }
-        let sample = reader
-            .read_sample(track_id, sample_id)
-            .map_err(|e| {
-                VideoError::invalid(path, format!("sample {sample_id}: {e} (truncated file?)"))
-            })?
-            .ok_or_else(|| {
-                VideoError::invalid(path, format!("sample {sample_id} is missing (truncated file?)"))
-            })?;
+        let sample = read_sample(&mut reader, path, track_id, sample_id)?;
         let mut bytes = sample.bytes.to_vec();
         if sample_id == first_sample && !wmunit_av1::starts_with_sequence_header(&bytes) {
             bytes.splice(0..0, sequence_header.iter().copied());
         }
-        let pictures = decoder.decode(&bytes).map_err(|e| {
-            VideoError::invalid(path, format!("sample {sample_id}: {e}"))
-        })?;
-        emit(pictures, &mut produced);
+        let pictures = decoder
+            .decode(&bytes)
+            .map_err(|e| VideoError::invalid(path, format!("sample {sample_id}: {e}")))?;
+        emit(pictures, &mut window);
     }
     let rest = decoder
         .flush()
         .map_err(|e| VideoError::invalid(path, format!("at the end: {e}")))?;
-    emit(rest, &mut produced);
+    emit(rest, &mut window);
     Ok(fps)
 }
 
