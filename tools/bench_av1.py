@@ -19,17 +19,16 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def clip(path, h, w, n):
-    t = np.arange(n)[:, None, None]
-    x = np.arange(w)[None, None, :]
-    y = np.arange(h)[None, :, None]
+    x = np.arange(w)[None, :]
+    y = np.arange(h)[:, None]
     rng = np.random.default_rng(0)
     with av.open(str(path), "w") as out:
         s = out.add_stream("libsvtav1", rate=10)
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
         s.options = {"crf": "30", "g": "2", "preset": "12"}
         for i in range(n):
-            img = np.stack([(3 * x + 0 * y + 5 * t[i]) % 256, (4 * y + 0 * x) % 256,
-                            np.where((x + 7 * t[i]) % 64 < 20, 230, 50) + 0 * y], -1)
+            img = np.stack([(3 * x + 0 * y + 5 * i) % 256, (4 * y + 0 * x) % 256,
+                            np.where((x + 7 * i) % 64 < 20, 230, 50) + 0 * y], -1)
             img = np.clip(img + rng.integers(-8, 9, img.shape), 0, 255).astype(np.uint8)
             for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
                 out.mux(p)
