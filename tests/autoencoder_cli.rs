@@ -112,7 +112,7 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     let seven = p("seven.gif");
     write_video(
         std::path::Path::new(&seven),
-        &Video::new(episode.frames()[..7].to_vec(), 10.0).unwrap(),
+        &Video::new(frames[..7].to_vec(), 10.0).unwrap(),
     )
     .unwrap();
     assert_eq!(reconstruct(&seven, &[]), ExitCode::FAILURE);

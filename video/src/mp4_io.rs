@@ -157,15 +157,15 @@ fn closed_group_starts(pts: &[i64], sync: &[usize]) -> Vec<(u32, usize)> {
     let mut points = vec![(1, 0)];
     let mut prefix_max = 0; // the largest rank among samples 0..i
     let mut next_sync = sync.iter().peekable();
-    for i in 0..n {
+    for (i, &r) in rank.iter().enumerate() {
         while next_sync.peek().is_some_and(|&&s| s < i) {
             next_sync.next();
         }
         let is_sync = next_sync.peek().is_some_and(|&&s| s == i);
-        if i > 0 && is_sync && rank[i] == i && prefix_max < i {
+        if i > 0 && is_sync && r == i && prefix_max < i {
             points.push((i as u32 + 1, i));
         }
-        prefix_max = prefix_max.max(rank[i]);
+        prefix_max = prefix_max.max(r);
     }
     points
 }
@@ -497,7 +497,7 @@ impl H264Mp4Writer {
         height: u32,
         fps: f64,
     ) -> Result<H264Mp4Writer, VideoError> {
-        if width % 2 != 0 || height % 2 != 0 || width == 0 || height == 0 {
+        if !width.is_multiple_of(2) || !height.is_multiple_of(2) || width == 0 || height == 0 {
             return Err(VideoError::invalid(
                 path,
                 format!("H.264 needs even, non-zero frame sizes, got {width}x{height}"),
