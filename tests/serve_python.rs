@@ -43,7 +43,9 @@ fn python_has_grpc(python: &str) -> Result<(), String> {
 
 /// Runs `script` (from the repository root) against the server at `server` (host:port) with
 /// `extra` arguments, or skips (see the module docs).
-fn run_script(test: &str, script: &str, server: &str, extra: &[&std::ffi::OsStr]) {
+/// Runs a Python client against the server; `false` when it was skipped (no grpcio, and
+/// `WMUNIT_REQUIRE_PYTHON_GRPC` unset), so the caller checks nothing the script would have done.
+fn run_script(test: &str, script: &str, server: &str, extra: &[&std::ffi::OsStr]) -> bool {
     let py = python();
     if let Err(why) = python_has_grpc(&py) {
         let msg = format!(
@@ -56,7 +58,7 @@ fn run_script(test: &str, script: &str, server: &str, extra: &[&std::ffi::OsStr]
             "{msg}"
         );
         eprintln!("SKIPPED {test}: {msg}");
-        return;
+        return false;
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut cmd = Command::new(&py);
@@ -74,6 +76,7 @@ fn run_script(test: &str, script: &str, server: &str, extra: &[&std::ffi::OsStr]
     );
     assert!(stdout.contains("passed, 0 failed"), "{stdout}");
     eprintln!("{stdout}");
+    true
 }
 
 #[test]
@@ -93,7 +96,7 @@ fn python_grpcio_client_drives_the_server() {
 fn python_interact_example_runs_a_closed_loop_session() {
     let s = TestServer::start(ServerConfig::default());
     let server = s.url.trim_start_matches("http://").to_string();
-    run_script(
+    let ran = run_script(
         "python_interact_example_runs_a_closed_loop_session",
         "clients/python/interact_example.py",
         &server,
@@ -106,7 +109,9 @@ fn python_interact_example_runs_a_closed_loop_session() {
         ],
     );
     let m = s.metrics();
-    assert_eq!((m.sessions_completed, m.sessions_invalid), (1, 1), "{m:?}");
+    if ran {
+        assert_eq!((m.sessions_completed, m.sessions_invalid), (1, 1), "{m:?}");
+    }
     s.shutdown();
 }
 
