@@ -65,6 +65,11 @@ pub struct ControllabilityArgs {
     /// Chunks per rollout.
     #[arg(long, default_value_t = 3)]
     chunks: usize,
+    /// Start every rollout at this frame of its episode instead of the first: with `--chunks 1`,
+    /// `--start 16` scores a later chunk given a true frame as context (teacher forcing), to
+    /// tell apart a later chunk's own difficulty from the drift of generated context.
+    #[arg(long, default_value_t = 0)]
+    start: usize,
     /// Sampler steps (default: the checkpoint's).
     #[arg(long)]
     steps: Option<usize>,
@@ -147,6 +152,9 @@ pub struct EmbodimentReport {
 pub struct ControllabilityReport {
     pub model: String,
     pub chunks: usize,
+    /// The episode frame the rollouts start from (`--start`).
+    #[serde(default)]
+    pub start: usize,
     pub frames_per_chunk: usize,
     pub seed: u64,
     pub steps: Option<usize>,
@@ -161,6 +169,21 @@ pub struct Episode {
     pub states: Vec<f32>,
     pub actions: Vec<f32>,
     pub truth: Option<EpisodeTruth>,
+}
+
+impl Episode {
+    /// The episode from frame `start` on, as if it began there.
+    pub fn from_frame(self, start: usize) -> Episode {
+        let per = |v: &[f32]| v.len() / self.frames.len().max(1);
+        let (s, a) = (per(&self.states), per(&self.actions));
+        let start = start.min(self.frames.len());
+        Episode {
+            states: self.states[start * s..].to_vec(),
+            actions: self.actions[start * a..].to_vec(),
+            frames: self.frames[start..].to_vec(),
+            truth: self.truth.map(|t| t.from_frame(start)),
+        }
+    }
 }
 
 /// What the evaluation of one embodiment is given.
@@ -445,6 +468,7 @@ pub fn loss_gaps(
 fn load_episodes(
     path: &Path,
     n: usize,
+    start: usize,
     need_frames: usize,
 ) -> anyhow::Result<(String, Vec<Episode>)> {
     let ds = LeRobotDataset::open(path)?;
@@ -460,13 +484,14 @@ fn load_episodes(
     let mut out = Vec::with_capacity(count);
     for meta in ds.episodes.iter().take(count) {
         let ep = LoadedEpisode::load(&ds, meta.episode_index, &key)?;
-        if ep.frames.len() < need_frames {
+        if ep.frames.len() < start + need_frames {
             bail!(
-                "{}: episode {} has {} frames; --chunks needs {need_frames} (the first frame and \
-                 the chunks' frames)",
+                "{}: episode {} has {} frames; --start {start} --chunks needs {} (the start, the \
+                 first frame and the chunks' frames)",
                 path.display(),
                 ep.episode.index,
-                ep.frames.len()
+                ep.frames.len(),
+                start + need_frames
             );
         }
         let truth = match &tabletop {
@@ -478,7 +503,8 @@ fn load_episodes(
             actions: ep.episode.action.clone(),
             frames: ep.frames,
             truth,
-        });
+        }
+        .from_frame(start));
     }
     Ok((embodiment, out))
 }
@@ -505,6 +531,7 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
     let mut report = ControllabilityReport {
         model,
         chunks: args.chunks,
+        start: args.start,
         frames_per_chunk: horizon,
         seed: args.seed,
         steps: args.steps,
@@ -512,7 +539,7 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
         embodiments: Vec::new(),
     };
     for path in &args.data {
-        let (embodiment, episodes) = load_episodes(path, args.episodes, 1 + args.chunks * horizon)?;
+        let (embodiment, episodes) = load_episodes(path, args.episodes, args.start, 1 + args.chunks * horizon)?;
         let e = generator.embodiment(&embodiment).with_context(|| {
             format!(
                 "{}: the model does not serve its embodiment",
@@ -696,6 +723,34 @@ mod tests {
             (s, a),
             (vec![3.0, 3.0 + 0.8 * 4.0], eps[0].actions[..8].to_vec())
         );
+    }
+
+    #[test]
+    fn an_episode_from_a_later_frame_starts_there() {
+        let ep = episode(3.0, 0.8, 9).from_frame(4);
+        assert_eq!(ep.frames.len(), 5);
+        assert_eq!(ep.frames[0], dot_frame(3.0 + 0.8 * 4.0));
+        assert_eq!(ep.states, episode(3.0, 0.8, 9).states[4..].to_vec());
+        assert_eq!(ep.actions[0], 3.0 + 0.8 * 5.0);
+        // The later start is an episode like any other: the simulator still scores the maximum.
+        let eps: Vec<Episode> = episodes()
+            .into_iter()
+            .map(|e| Episode {
+                frames: (0..13).map(|t| dot_frame(e.states[0] + t as f32)).collect(),
+                states: (0..13).map(|t| e.states[0] + t as f32).collect(),
+                actions: (0..13).map(|t| e.states[0] + (t + 1) as f32).collect(),
+                truth: None,
+            })
+            .map(|e| e.from_frame(4))
+            .collect();
+        let oracle = score_videos(&setup(), &eps, |specs| {
+            Ok(specs
+                .iter()
+                .map(|s| s.actions.iter().map(|&a| dot_frame(a)).collect())
+                .collect())
+        })
+        .unwrap();
+        assert_eq!(oracle.psnr_own_db.mean, PSNR_CAP);
     }
 
     #[test]

@@ -39,6 +39,17 @@ pub struct EpisodeTruth {
 }
 
 impl EpisodeTruth {
+    /// The truth of the episode's frames from `start` on, frame `start` becoming frame 0.
+    pub fn from_frame(mut self, start: usize) -> EpisodeTruth {
+        let start_at = |n: usize| start.min(n);
+        self.clean.drain(..start_at(self.clean.len()));
+        self.masks.drain(..start_at(self.masks.len()));
+        self.effector.drain(..start_at(self.effector.len()));
+        self.templates.drain(..start_at(self.templates.len()));
+        self.object.drain(..start_at(self.object.len()));
+        self
+    }
+
     /// The effector and object pixels of frame `t` as one mask.
     pub fn moving_mask(&self, t: usize) -> Mask {
         let side = self.clean[t].dimensions();
