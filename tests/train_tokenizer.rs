@@ -93,6 +93,51 @@ fn train_and_resume() {
     let weights = |d: &str| tensor_bytes(&Path::new(d).join("model.safetensors"));
     assert_eq!(weights(&a), weights(&b), "resumed run differs");
 
+    // Dead-code restart, every 2 forward calls here (100 in the official config): it rewrites
+    // the codebook, and a run resumed between two restarts (from the counts saved with the
+    // checkpoint) restarts the same codes as an uninterrupted one.
+    let restart_config = |every: usize, name: &str| {
+        let mut config = serde_json::to_value(wmunit_model::unit::UnitConfig::tabletop()).unwrap();
+        for stage in config["vq_cfg"]["stages"].as_array_mut().unwrap() {
+            stage["code_restart"] = serde_json::json!(every > 0);
+            stage["restart_interval"] = serde_json::json!(every.max(1));
+        }
+        std::fs::write(p(name), config.to_string()).unwrap();
+        p(name)
+    };
+    let (every2, never) = (
+        restart_config(2, "every2.json"),
+        restart_config(0, "never.json"),
+    );
+    let (c, d, e) = (p("restart_c"), p("restart_d"), p("restart_e"));
+    assert_eq!(
+        train_in(&c, "4", &["--config", &every2, "--stop-at", "2"]),
+        ExitCode::SUCCESS
+    );
+    assert!(Path::new(&c).join("code_usage.json").is_file());
+    copy_dir(Path::new(&c), Path::new(&d));
+    assert_eq!(train_in(&c, "4", &["--resume"]), ExitCode::SUCCESS);
+    assert_eq!(
+        train_in(&d, "4", &["--resume", "--stop-at", "3"]),
+        ExitCode::SUCCESS
+    );
+    assert_eq!(train_in(&d, "4", &["--resume"]), ExitCode::SUCCESS);
+    assert_eq!(
+        weights(&c),
+        weights(&d),
+        "resumed run with restarts differs"
+    );
+    assert_eq!(train_in(&e, "4", &["--config", &never]), ExitCode::SUCCESS);
+    let codebook = |dir: &str| -> Vec<Vec<u8>> {
+        weights(dir)
+            .into_iter()
+            .filter(|(name, _)| name.starts_with("vq.layers."))
+            .map(|(_, bytes)| bytes)
+            .collect()
+    };
+    assert_eq!(codebook(&c).len(), 2);
+    assert_ne!(codebook(&c), codebook(&e), "no code was restarted");
+
     // The report on the paired episodes: without noise the noisy route is the clean one
     // (ratio 1, no drift); with noise it differs. The baseline slot takes any tokenizer.
     let report = |noise: &str, name: &str| {

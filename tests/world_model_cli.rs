@@ -193,6 +193,24 @@ fn train_world_models_and_run_the_demos() {
         train("raw", &p("wm_noise_bad"), "1", &bad_noise),
         ExitCode::FAILURE
     );
+    // A fine-tune keeps the checkpoint's recipe but for the flags given: here group contexts,
+    // whose rollouts then continue from the last generated latent.
+    let grouped = p("wm_raw_grouped");
+    let group = ["--init", raw.as_str(), "--group-context", "0.5"];
+    assert_eq!(train("raw", &grouped, "1", &group), ExitCode::SUCCESS);
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(&grouped).join("config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["train_context_noise"].as_f64(), Some(0.5), "{cfg}");
+    assert_eq!(cfg["context_noise"].as_f64(), Some(0.1), "{cfg}");
+    assert_eq!(cfg["train_group_context"].as_f64(), Some(0.5), "{cfg}");
+    assert_eq!(cfg["context"], "latent", "{cfg}");
+    let bad_group = ["--group-context", "1.5"];
+    assert_eq!(
+        train("raw", &p("wm_group_bad"), "1", &bad_group),
+        ExitCode::FAILURE
+    );
     // New unit checkpoints standardise UniT's features and also feed them to AdaLN.
     let cfg: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(Path::new(&unit).join("config.json")).unwrap(),
@@ -315,6 +333,19 @@ fn train_world_models_and_run_the_demos() {
     ]
     .concat();
     assert_eq!(run(&wm4_args), ExitCode::SUCCESS);
+    // Every context a group latent (the 4 frames ending at the context frame), and rollouts
+    // (the periodic evaluation's) continuing from the last generated latent.
+    let wm4_grouped = p("wm_raw4_grouped");
+    let grouped_args: Vec<&str> = wm4_args
+        .iter()
+        .map(|&a| if a == wm4 { wm4_grouped.as_str() } else { a })
+        .chain(["--group-context", "1"])
+        .collect();
+    assert_eq!(run(&grouped_args), ExitCode::SUCCESS);
+    let evals =
+        std::fs::read_to_string(dir.path().join("wm_raw4_grouped/training_eval.jsonl")).unwrap();
+    let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+    assert_eq!(row["frames"], 8, "{row}");
     let evals = std::fs::read_to_string(dir.path().join("wm_raw4/training_eval.jsonl")).unwrap();
     let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
     assert_eq!(row["frames"], 8, "{row}");

@@ -498,13 +498,15 @@ fn load_episodes(
             Some(t) => Some(t.truth(ep.episode.index, &ep.episode.state)?),
             None => None,
         };
-        out.push(Episode {
-            states: ep.episode.state.clone(),
-            actions: ep.episode.action.clone(),
-            frames: ep.frames,
-            truth,
-        }
-        .from_frame(start));
+        out.push(
+            Episode {
+                states: ep.episode.state.clone(),
+                actions: ep.episode.action.clone(),
+                frames: ep.frames,
+                truth,
+            }
+            .from_frame(start),
+        );
     }
     Ok((embodiment, out))
 }
@@ -539,7 +541,8 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
         embodiments: Vec::new(),
     };
     for path in &args.data {
-        let (embodiment, episodes) = load_episodes(path, args.episodes, args.start, 1 + args.chunks * horizon)?;
+        let (embodiment, episodes) =
+            load_episodes(path, args.episodes, args.start, 1 + args.chunks * horizon)?;
         let e = generator.embodiment(&embodiment).with_context(|| {
             format!(
                 "{}: the model does not serve its embodiment",

@@ -20,6 +20,7 @@ use wmunit_data::{
 use wmunit_model::distributed::{Collective, all_reduce_mean};
 use wmunit_model::unit::alexnet::AlexNet;
 use wmunit_model::unit::backbone::VisualBackbone;
+use wmunit_model::unit::code_restart::CodeRestart;
 use wmunit_model::unit::codebook_usage::CodebookUsage;
 use wmunit_model::unit::train::{ScenarioLosses, multi_scenario_losses};
 use wmunit_model::unit::{Presence, TokenizerInput, UnitConfig, UnitTokenizer};
@@ -283,6 +284,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         }
     }
     .train();
+    let mut restart = CodeRestart::new(&model.config.vq_stages());
     if resume_at.is_some() {
         // The same weights again, now with the parameter ids the optimizer state is keyed by.
         let restored;
@@ -292,6 +294,15 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
             args.out.display(),
             restored.describe()
         );
+        // The codes counted since the last restart (absent in checkpoints that predate it).
+        let path = args.out.join(CODE_USAGE_FILE);
+        if path.is_file() {
+            let counts: Vec<Vec<u64>> = serde_json::from_str(&std::fs::read_to_string(&path)?)
+                .with_context(|| format!("{}: not codebook usage counts", path.display()))?;
+            let usage = CodebookUsage::from_counts(counts, &model.vq.codebook_sizes())
+                .with_context(|| path.display().to_string())?;
+            restart.set_usage(usage)?;
+        }
     }
     // The logged losses are reduced at log steps, so those must agree too.
     let agreed = format!(
@@ -319,6 +330,9 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         device,
         // Codes chosen since the last progress line, per residual-VQ stage.
         usage: CodebookUsage::new(&model.vq.codebook_sizes()),
+        restart,
+        stage_inputs: Vec::new(),
+        restarted: 0,
         collective: &*collective,
         logged: Logged::default(),
     };
@@ -359,9 +373,18 @@ struct TokenizerTask<'a> {
     /// The training device (autodiff).
     device: Device,
     usage: CodebookUsage,
+    /// The residual VQ's dead-code restart, and the last step's stage inputs it samples.
+    restart: CodeRestart,
+    stage_inputs: Vec<Tensor<2>>,
+    /// Codes restarted since the last progress line.
+    restarted: usize,
     collective: &'a dyn Collective,
     logged: Logged,
 }
+
+/// The codes each VQ stage chose since the last dead-code restart, saved with each checkpoint
+/// so a resumed run restarts the same codes as an uninterrupted one.
+const CODE_USAGE_FILE: &str = "code_usage.json";
 
 impl Task<UnitTokenizer> for TokenizerTask<'_> {
     fn gradients(&mut self, model: &UnitTokenizer, step: usize) -> anyhow::Result<Gradients> {
@@ -442,6 +465,8 @@ impl Task<UnitTokenizer> for TokenizerTask<'_> {
             multi_scenario_losses(model, &input, mask)?
         };
         self.usage.add(losses.all.indices.clone())?;
+        self.restart.observe(losses.all.indices.clone())?;
+        self.stage_inputs = losses.all.stage_inputs.clone();
         let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
         self.logged = Logged {
             windows: b,
@@ -461,6 +486,26 @@ impl Task<UnitTokenizer> for TokenizerTask<'_> {
         })
     }
 
+    fn updated(&mut self, model: UnitTokenizer, step: usize) -> anyhow::Result<UnitTokenizer> {
+        // One forward call per update: `step + 1` calls are done.
+        let calls = step + 1;
+        if !self.restart.any_due(calls) {
+            return Ok(model);
+        }
+        let mut model = model;
+        let mut rng = Rng::derive(self.args.seed, "code-restart", calls as u64);
+        let (vq, restarted) = self.restart.restart(
+            model.vq,
+            &self.stage_inputs,
+            calls,
+            &mut rng,
+            self.collective,
+        )?;
+        model.vq = vq;
+        self.restarted += restarted.iter().sum::<usize>();
+        Ok(model)
+    }
+
     fn progress(&mut self, p: &Progress) -> anyhow::Result<String> {
         // The logged losses are the global batch's (every rank takes part in the reduce).
         let b = self.logged.windows;
@@ -470,10 +515,11 @@ impl Task<UnitTokenizer> for TokenizerTask<'_> {
         }
         let [loss, vision, action, vq] = global;
         let line = format!(
-            "loss {loss:.4}  vision {vision:.4}  action {action:.4}  vq {vq:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  {:.2} steps/s{}",
+            "loss {loss:.4}  vision {vision:.4}  action {action:.4}  vq {vq:.4}  action-only rows: vision {:.4} action {:.4}  codes used (perplexity) {}  restarted {}  {:.2} steps/s{}",
             self.logged.action_only.0,
             self.logged.action_only.1,
             self.usage.summary(),
+            self.restarted,
             p.rate,
             if p.collective.world_size() > 1 {
                 "  (action-only rows and codes: rank 0's share)"
@@ -482,11 +528,16 @@ impl Task<UnitTokenizer> for TokenizerTask<'_> {
             }
         );
         self.usage.reset();
+        self.restarted = 0;
         Ok(line)
     }
 
     fn save(&mut self, model: &UnitTokenizer, out: &Path, _done: usize) -> anyhow::Result<()> {
         model.valid().save(out)?;
+        crate::write_atomic(
+            &out.join(CODE_USAGE_FILE),
+            serde_json::to_string(self.restart.usage().counts())?.as_bytes(),
+        )?;
         let norms: Vec<&Normalizer> = self.sources.iter().map(|s| &s.norm).collect();
         crate::write_atomic(
             &out.join(NORMALIZERS_FILE),

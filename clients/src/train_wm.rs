@@ -25,8 +25,8 @@ use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
-    Autoencoder, ChunkBatch, CondMode, DitConfig, Method, RolloutSpec, SamplerConfig, UnitFeatures,
-    WmConfig, WorldModel,
+    Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
+    SamplerConfig, UnitFeatures, WmConfig, WorldModel,
 };
 use wmunit_video::Frame;
 
@@ -103,12 +103,20 @@ pub struct WmArgs {
     #[arg(long)]
     resume: bool,
     /// Context noise augmentation: noise the conditioning latent to a level σ ~ U(0, MAX) per
-    /// sample, given to the DiT as its frame time (GameNGen); 0 keeps it clean.
-    #[arg(long, default_value_t = 0.0)]
-    context_noise: f64,
+    /// sample, given to the DiT as its frame time (GameNGen); 0 keeps it clean. This and the
+    /// other recipe flags below default to 0 for a new model; with `--init`, left out, they keep
+    /// the checkpoint's value.
+    #[arg(long)]
+    context_noise: Option<f64>,
     /// The context noise level rollouts of the checkpoint use (0 = clean).
-    #[arg(long, default_value_t = 0.0)]
-    sample_context_noise: f64,
+    #[arg(long)]
+    sample_context_noise: Option<f64>,
+    /// Share of samples whose context is the latent of the group of frames ending at the context
+    /// frame instead of that frame's lone latent. Above 0, the checkpoint's rollouts take their
+    /// later chunks' context from the last generated latent (no decode and re-encode), which is
+    /// what such a context looks like.
+    #[arg(long)]
+    group_context: Option<f64>,
     /// Give every frame's tokens the context frame's patch at the same place (channel
     /// concatenation of the context, as DIAMOND does), so the unchanged scene is a local copy.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -121,8 +129,8 @@ pub struct WmArgs {
     position_input: Option<bool>,
     /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
     /// its change from the context relative to the sample's mean change (0 = plain loss).
-    #[arg(long, default_value_t = 0.0)]
-    moving_weight: f64,
+    #[arg(long)]
+    moving_weight: Option<f64>,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -151,12 +159,15 @@ pub struct Source {
 impl Source {
     /// The latents of the chunk starting at frame `t`: frame `t` alone, then the chunk's
     /// `horizon / T` groups.
+    /// The context latent at frame `t` (that frame alone, or with `group_context` the group of
+    /// `g` frames ending at it), then the chunk's `horizon / g` latent frames.
     fn chunk_latents(
         &self,
         e: usize,
         t: usize,
         horizon: usize,
         g: usize,
+        group_context: bool,
         out: &mut Vec<f32>,
     ) -> anyhow::Result<()> {
         let store = self
@@ -164,7 +175,11 @@ impl Source {
             .as_ref()
             .context("an evaluation source has no latents")?;
         let mut read = || -> anyhow::Result<()> {
-            store.single(e, t, out)?;
+            if group_context && g > 1 && t + 1 >= g {
+                store.group(e, t + 1 - g, out)?;
+            } else {
+                store.single(e, t, out)?;
+            }
             for j in 0..horizon / g {
                 let f = t + 1 + j * g;
                 if g == 1 {
@@ -549,12 +564,33 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 default_chunks: 10,
                 max_chunks: 64,
                 unit_features,
-                train_context_noise: args.context_noise,
-                context_noise: args.sample_context_noise,
-                train_moving_weight: args.moving_weight,
+                train_context_noise: 0.0,
+                context_noise: 0.0,
+                context: ContextSource::Frame,
+                train_group_context: 0.0,
+                train_moving_weight: 0.0,
             }
         }
     };
+    // The recipe flags given; `--init` keeps the checkpoint's others.
+    for (value, field) in [
+        (args.context_noise, &mut config.train_context_noise),
+        (args.sample_context_noise, &mut config.context_noise),
+        (args.group_context, &mut config.train_group_context),
+        (args.moving_weight, &mut config.train_moving_weight),
+    ] {
+        // Ranges are checked with the whole config when the model is assembled.
+        if let Some(v) = value {
+            *field = v;
+        }
+    }
+    if args.group_context.is_some() {
+        config.context = if config.train_group_context > 0.0 {
+            ContextSource::Latent
+        } else {
+            ContextSource::Frame
+        };
+    }
     // Only `--init` can disagree with the flag: a new model took it above.
     let adds_position = match args.position_input {
         Some(true) => !std::mem::replace(&mut config.dit.position_input, true),
@@ -759,7 +795,10 @@ impl Task<Dit> for WmTask<'_> {
                 continue;
             }
             let t = rng.below(ep.len() - hz);
-            s.chunk_latents(e, t, hz, g, &mut latents)?;
+            // Drawn only for models trained with group contexts, so others keep their batches.
+            let grouped =
+                config.train_group_context > 0.0 && rng.chance(config.train_group_context);
+            s.chunk_latents(e, t, hz, g, grouped, &mut latents)?;
             let (actions, _) = ep.actions(&s.norm, t, hz)?;
             chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
         }
@@ -833,10 +872,10 @@ impl Task<Dit> for WmTask<'_> {
         })
     }
 
-    fn updated(&mut self, model: &Dit, step: usize) -> anyhow::Result<()> {
+    fn updated(&mut self, model: Dit, step: usize) -> anyhow::Result<Dit> {
         let decay = self.args.ema.min(1.0 - 1.0 / (step + 2) as f64);
         self.ema = ema_update(self.ema.clone(), &model.valid(), decay);
-        Ok(())
+        Ok(model)
     }
 
     fn progress(&mut self, p: &Progress) -> anyhow::Result<String> {

@@ -5,7 +5,7 @@
 
 use burn::tensor::Device;
 use wmunit_model::wm::tiny::{tiny_config, tiny_model, tiny_model_with, write_tiny_checkpoint};
-use wmunit_model::wm::{CondMode, RolloutSpec, SessionSpec, WmError, WorldModel};
+use wmunit_model::wm::{CondMode, ContextSource, RolloutSpec, SessionSpec, WmError, WorldModel};
 use wmunit_video::Frame;
 
 fn observation(seed: u8) -> Frame {
@@ -351,4 +351,28 @@ fn context_noise_is_seeded_and_changes_the_rollout() {
     let noised = go(&wm);
     assert_eq!(noised, go(&wm), "same seed, same frames");
     assert_ne!(clean, noised, "the context level reaches the model");
+}
+
+#[test]
+fn later_chunks_can_take_the_last_generated_latent_as_context() {
+    let device = Device::flex();
+    for t in [1, 4] {
+        let mut wm = tiny_model_with(CondMode::Raw, t, &device).unwrap();
+        let go = |wm: &WorldModel| {
+            wm.rollout(vec![spec(wm, "tabletop_human", 2, 5)], |_, _, _| {})
+                .unwrap()
+                .remove(0)
+        };
+        let reencoded = go(&wm);
+        wm.config.context = ContextSource::Latent;
+        let latent = go(&wm);
+        assert_eq!(latent, go(&wm), "T = {t}: same seed, same frames");
+        // The first chunk starts from the observation either way; the second from another latent.
+        assert_eq!(latent[..4], reencoded[..4], "T = {t}");
+        assert_ne!(
+            latent[4..],
+            reencoded[4..],
+            "T = {t}: the context source changed nothing"
+        );
+    }
 }

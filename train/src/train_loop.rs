@@ -51,9 +51,11 @@ pub trait Task<M: Module> {
     /// draws the same global batch and takes its share.
     fn gradients(&mut self, model: &M, step: usize) -> anyhow::Result<Gradients>;
 
-    /// After the optimiser's update `step`: e.g. EMA weights follow the trained ones.
-    fn updated(&mut self, _model: &M, _step: usize) -> anyhow::Result<()> {
-        Ok(())
+    /// After the optimiser's update `step`: e.g. EMA weights follow the trained ones, or a
+    /// codebook restarts its dead codes. Returns the model the next step trains (parameter ids
+    /// kept, so the optimiser state follows).
+    fn updated(&mut self, model: M, _step: usize) -> anyhow::Result<M> {
+        Ok(model)
     }
 
     /// The text after `step N/M` on a progress line. Called on every rank at each log step (a
@@ -134,7 +136,7 @@ impl TrainLoop<'_> {
             loss_sum += all_reduce_mean(share.loss, share.samples, self.collective)?;
             losses += 1;
             model = optim.step(self.schedule.lr(step), model, grads);
-            task.updated(&model, step)?;
+            model = task.updated(model, step)?;
 
             let done = step + 1;
             let due = |every: usize| done == end || (every > 0 && done.is_multiple_of(every));

@@ -89,6 +89,29 @@ impl CodebookUsage {
             .join(" ")
     }
 
+    /// `counts[stage][code]` since the last reset.
+    pub fn counts(&self) -> &[Vec<u64>] {
+        &self.counts
+    }
+
+    /// Counts saved with [`Self::counts`], checked against stages of `sizes` codes.
+    pub fn from_counts(counts: Vec<Vec<u64>>, sizes: &[usize]) -> Result<Self, UnitError> {
+        let got: Vec<usize> = counts.iter().map(Vec::len).collect();
+        if got != sizes {
+            return Err(UnitError::Input(format!(
+                "codebook usage counts of sizes {got:?}, the codebook has {sizes:?}"
+            )));
+        }
+        Ok(CodebookUsage { counts })
+    }
+
+    /// Clears the counts of the stages marked in `which`.
+    pub fn reset_stages(&mut self, which: &[bool]) {
+        for (c, _) in self.counts.iter_mut().zip(which).filter(|(_, w)| **w) {
+            c.fill(0);
+        }
+    }
+
     pub fn reset(&mut self) {
         for c in &mut self.counts {
             c.fill(0);

@@ -135,6 +135,26 @@ pub struct VqStage {
     pub n_e: usize,
     pub e_dim: usize,
     pub beta: f64,
+    /// Dead-code restart while training (official `VQStageConfig` defaults; see
+    /// [`super::code_restart`]).
+    #[serde(default = "yes")]
+    pub code_restart: bool,
+    #[serde(default = "restart_interval")]
+    pub restart_interval: usize,
+    #[serde(default = "max_restart_steps")]
+    pub max_restart_steps: usize,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn restart_interval() -> usize {
+    100
+}
+
+fn max_restart_steps() -> usize {
+    50_000
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -223,6 +243,9 @@ impl UnitConfig {
                 n_e: self.vq_cfg.n_e.unwrap_or(128),
                 e_dim: self.vq_cfg.e_dim,
                 beta: 0.25,
+                code_restart: yes(),
+                restart_interval: restart_interval(),
+                max_restart_steps: max_restart_steps(),
             }]
         } else {
             self.vq_cfg.stages.clone()

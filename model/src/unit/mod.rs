@@ -6,6 +6,7 @@ pub mod action_decoder;
 pub mod alexnet;
 pub mod backbone;
 pub mod checkpoint;
+pub mod code_restart;
 pub mod codebook_usage;
 pub mod config;
 pub mod cs;

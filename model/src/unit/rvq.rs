@@ -27,6 +27,8 @@ pub struct Quantized {
     pub indices: Tensor<3, Int>,
     /// Scalar VQ loss summed over stages.
     pub loss: Tensor<1>,
+    /// Each stage's input rows `[B·Q, D]`, detached: what a dead-code restart samples from.
+    pub stage_inputs: Vec<Tensor<2>>,
 }
 
 pub fn init(stages: &[VqStage], device: &Device) -> Rvq {
@@ -60,8 +62,11 @@ impl Rvq {
         let mut quantized = Tensor::<3>::zeros([b, q, d], &device);
         let mut loss = Tensor::<1>::zeros([1], &device);
         let mut indices = Vec::new();
+        let mut stage_inputs = Vec::with_capacity(self.layers.len());
         for layer in &self.layers {
-            let idx = layer.nearest(r.clone().reshape([b * q, d]));
+            let flat = r.clone().reshape([b * q, d]);
+            stage_inputs.push(flat.clone().detach());
+            let idx = layer.nearest(flat);
             let e = layer
                 .embedding
                 .weight
@@ -80,6 +85,7 @@ impl Rvq {
             quantized,
             indices: Tensor::cat(indices, 2),
             loss,
+            stage_inputs,
         }
     }
 

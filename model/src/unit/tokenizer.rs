@@ -68,6 +68,8 @@ pub struct TokenizerLosses {
     pub action_pred: Tensor<3>,
     /// `[B, Q, stages]` codes the rows chose (for codebook-usage reports).
     pub indices: Tensor<3, Int>,
+    /// Each VQ stage's input rows (for the dead-code restart).
+    pub stage_inputs: Vec<Tensor<2>>,
 }
 
 impl UnitTokenizer {
@@ -325,7 +327,7 @@ impl UnitTokenizer {
             masked_smooth_l1(action_pred.clone(), input.actions.clone(), action_mask).mean();
         let w = &self.config.reconstruction_loss_weights;
         let vq = out.quantized.loss;
-        let indices = out.quantized.indices;
+        let (indices, stage_inputs) = (out.quantized.indices, out.quantized.stage_inputs);
         let total =
             vision.clone() * w.vision + action.clone() * w.action + vq.clone() * w.vq_commitment;
         Ok(TokenizerLosses {
@@ -336,6 +338,7 @@ impl UnitTokenizer {
             vision_pred,
             action_pred,
             indices,
+            stage_inputs,
         })
     }
 }

@@ -99,6 +99,7 @@ pub fn multi_scenario_losses(
             vision_pred,
             action_pred,
             indices: quantized.indices,
+            stage_inputs: quantized.stage_inputs,
         },
     })
 }

@@ -28,6 +28,7 @@ use super::dit::{Dit, DitCondition, DitConfig};
 use super::dit_cpu;
 use super::error::WmError;
 use super::flow::TimeSampling;
+use super::rollout::ContextSource;
 use super::sampler::SamplerConfig;
 use crate::unit::{Presence, TokenizerInput, UnitTokenizer};
 
@@ -72,6 +73,14 @@ pub struct WmConfig {
     pub train_context_noise: f64,
     #[serde(default)]
     pub context_noise: f64,
+    /// Where a rollout's later chunks take their context from.
+    #[serde(default)]
+    pub context: ContextSource,
+    /// Training: the share of samples whose context is the latent of the `T`-frame group ending
+    /// at the context frame (what a [`ContextSource::Latent`] rollout gives from its second chunk
+    /// on) instead of that frame's lone latent. Recorded for the checkpoint's history.
+    #[serde(default)]
+    pub train_group_context: f64,
     /// Training loss weight on moving latent positions (`wm::train::moving_weights`); 0 = the
     /// plain flow-matching loss. Recorded for the checkpoint's history, unused by rollouts.
     #[serde(default)]
@@ -198,6 +207,12 @@ impl WorldModel {
             if !(0.0..1.0).contains(&sigma) {
                 return bad(format!("{name} must be in [0, 1), got {sigma}"));
             }
+        }
+        if !(0.0..=1.0).contains(&config.train_group_context) {
+            return bad(format!(
+                "train_group_context must be a share in [0, 1], got {}",
+                config.train_group_context
+            ));
         }
         if !(config.train_moving_weight.is_finite() && config.train_moving_weight >= 0.0) {
             return bad(format!(

@@ -1,11 +1,13 @@
 //! Autoregressive rollouts: each chunk is sampled from noise conditioned on the last generated
-//! frame (re-encoded from its RGB8 pixels, exactly what a client receives) and the next action
-//! chunk; K chunks make the video. `start` validates a request and encodes its observation;
+//! frame and the next action chunk; K chunks make the video. The context of a later chunk is,
+//! per [`ContextSource`], the last generated frame re-encoded from its RGB8 pixels (exactly what
+//! a client receives) or the last generated latent itself. `start` validates a request and encodes its observation;
 //! `step` advances any set of rollouts by one chunk in one batched forward per sampler step, which
 //! is how the server batches concurrent requests. Each rollout draws its noise from its own
 //! seeded generator, so its frames do not depend on what it was batched with.
 
 use burn::tensor::{Tensor, TensorData};
+use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
 use wmunit_video::Frame;
 
@@ -20,6 +22,22 @@ use super::sampler::{SamplerConfig, guided_rows};
 pub const MAX_STEPS: usize = 1000;
 /// Largest accepted guidance weight.
 pub const MAX_GUIDANCE: f32 = 50.0;
+
+/// Where a rollout's second and later chunks take their context latent from. The first chunk's
+/// is always the observation coded alone.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ContextSource {
+    /// The chunk's last frame decoded to RGB8 and coded alone: the lone-frame latents a model
+    /// trained only on those sees (checkpoints that predate the choice).
+    #[default]
+    Frame,
+    /// The chunk's last latent frame as sampled (the group of the chunk's last `T` frames), with
+    /// no decode and re-encode: for models trained with group contexts
+    /// (`train_group_context > 0`), which learn that a group latent is as good a context as a
+    /// lone frame's.
+    Latent,
+}
 
 /// One rollout request, in the embodiment's raw units.
 #[derive(Debug, Clone)]
@@ -401,11 +419,21 @@ impl WorldModel {
         let mut next = Vec::with_capacity(n);
         for i in 0..n {
             let z = latents.clone().narrow(0, i, 1).reshape([lat, c, lh, lw]);
-            let frames = tensor_to_frames(self.autoencoder.decode_frames(z))?;
-            let last = frames
-                .last()
-                .ok_or_else(|| WmError::Internal("a chunk decoded to no frame".into()))?;
-            next.extend(self.encode_latents(&[last])?);
+            let frames = tensor_to_frames(self.autoencoder.decode_frames(z.clone()))?;
+            match self.config.context {
+                ContextSource::Frame => {
+                    let last = frames
+                        .last()
+                        .ok_or_else(|| WmError::Internal("a chunk decoded to no frame".into()))?;
+                    next.extend(self.encode_latents(&[last])?);
+                }
+                ContextSource::Latent => next.push(
+                    z.narrow(0, lat - 1, 1)
+                        .into_data()
+                        .try_into_vec_as::<f32>()
+                        .map_err(|e| WmError::Internal(format!("{e:?}")))?,
+                ),
+            }
             chunked.push(frames);
         }
         for (r, z) in group.iter_mut().zip(next) {

@@ -127,6 +127,8 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         unit_features: Default::default(),
         train_context_noise: 0.0,
         context_noise: 0.0,
+        context: Default::default(),
+        train_group_context: 0.0,
         train_moving_weight: 0.0,
     }
 }
