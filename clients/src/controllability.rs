@@ -173,7 +173,7 @@ pub struct Episode {
 
 impl Episode {
     /// The episode from frame `start` on, as if it began there.
-    pub fn from_frame(self, start: usize) -> Episode {
+    pub fn starting_at(self, start: usize) -> Episode {
         let per = |v: &[f32]| v.len() / self.frames.len().max(1);
         let (s, a) = (per(&self.states), per(&self.actions));
         let start = start.min(self.frames.len());
@@ -181,7 +181,7 @@ impl Episode {
             states: self.states[start * s..].to_vec(),
             actions: self.actions[start * a..].to_vec(),
             frames: self.frames[start..].to_vec(),
-            truth: self.truth.map(|t| t.from_frame(start)),
+            truth: self.truth.map(|t| t.starting_at(start)),
         }
     }
 }
@@ -505,7 +505,7 @@ fn load_episodes(
                 frames: ep.frames,
                 truth,
             }
-            .from_frame(start),
+            .starting_at(start),
         );
     }
     Ok((embodiment, out))
@@ -730,7 +730,7 @@ mod tests {
 
     #[test]
     fn an_episode_from_a_later_frame_starts_there() {
-        let ep = episode(3.0, 0.8, 9).from_frame(4);
+        let ep = episode(3.0, 0.8, 9).starting_at(4);
         assert_eq!(ep.frames.len(), 5);
         assert_eq!(ep.frames[0], dot_frame(3.0 + 0.8 * 4.0));
         assert_eq!(ep.states, episode(3.0, 0.8, 9).states[4..].to_vec());
@@ -744,7 +744,7 @@ mod tests {
                 actions: (0..13).map(|t| e.states[0] + (t + 1) as f32).collect(),
                 truth: None,
             })
-            .map(|e| e.from_frame(4))
+            .map(|e| e.starting_at(4))
             .collect();
         let oracle = score_videos(&setup(), &eps, |specs| {
             Ok(specs

@@ -40,7 +40,7 @@ pub struct EpisodeTruth {
 
 impl EpisodeTruth {
     /// The truth of the episode's frames from `start` on, frame `start` becoming frame 0.
-    pub fn from_frame(mut self, start: usize) -> EpisodeTruth {
+    pub fn starting_at(mut self, start: usize) -> EpisodeTruth {
         let start_at = |n: usize| start.min(n);
         self.clean.drain(..start_at(self.clean.len()));
         self.masks.drain(..start_at(self.masks.len()));

@@ -706,6 +706,14 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         args.eval_episodes,
         args.eval_chunks * config.horizon,
     )?;
+    let latent_shape = {
+        let f = autoencoder.config.spatial_factor();
+        (
+            autoencoder.config.latent_channels,
+            config.height / f,
+            config.width / f,
+        )
+    };
     let mut task = WmTask {
         args: &args,
         config,
@@ -715,6 +723,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         tokenizer,
         norms,
         ema,
+        latent_shape,
         plain: plain.clone(),
         device,
         collective: &*collective,
@@ -747,6 +756,8 @@ struct WmTask<'a> {
     norms: Vec<Normalizer>,
     /// The weights checkpoints hold and evaluation rolls out.
     ema: Dit,
+    /// `(C, h, w)` of one latent frame.
+    latent_shape: (usize, usize, usize),
     plain: Device,
     /// The training device (autodiff).
     device: Device,
@@ -771,14 +782,7 @@ impl Task<Dit> for WmTask<'_> {
     fn gradients(&mut self, model: &Dit, step: usize) -> anyhow::Result<Gradients> {
         let config = &self.config;
         let device = &self.device;
-        let (c, lh, lw) = {
-            let f = self.autoencoder.config.spatial_factor();
-            (
-                self.autoencoder.config.latent_channels,
-                config.height / f,
-                config.width / f,
-            )
-        };
+        let (c, lh, lw) = self.latent_shape;
         let per = c * lh * lw;
         let hz = config.horizon;
         let g = self.autoencoder.temporal_factor();

@@ -236,7 +236,7 @@ mod tests {
             .weight
             .val()
             .into_data()
-            .into_vec()
+            .try_into_vec_as::<f32>()
             .unwrap()
     }
 
