@@ -157,8 +157,6 @@ pub struct Source {
 }
 
 impl Source {
-    /// The latents of the chunk starting at frame `t`: frame `t` alone, then the chunk's
-    /// `horizon / T` groups.
     /// The context latent at frame `t` (that frame alone, or with `group_context` the group of
     /// `g` frames ending at it), then the chunk's `horizon / g` latent frames.
     fn chunk_latents(
