@@ -225,6 +225,58 @@ fn train_world_models_and_run_the_demos() {
         width
     );
 
+    // A unit fine-tune conditions on `--init`'s own tokenizer unless given another, whose
+    // feature statistics it then measures anew (the DiT reads standardised features).
+    let tok2 = p("tok2");
+    let mut tok2_args = tok.to_vec();
+    tok2_args[7] = &tok2;
+    tok2_args.extend(["--seed", "5"]);
+    assert_eq!(run(&tok2_args), ExitCode::SUCCESS);
+    let fine_tune = |init: &str, out: &str, tokenizer: Option<&str>| {
+        let mut args = vec![
+            "train",
+            "wm",
+            "--data",
+            &human,
+            "--autoencoder",
+            &ae_dir,
+            "--cond",
+            "unit",
+            "--init",
+            init,
+            "--out",
+            out,
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--latent-cache",
+            &cache,
+        ];
+        args.extend(tokenizer.iter().flat_map(|t| ["--tokenizer", t]));
+        run(&args)
+    };
+    let features = |d: &str| {
+        let cfg: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(Path::new(d).join("config.json")).unwrap(),
+        )
+        .unwrap();
+        cfg["unit_features"].clone()
+    };
+    let tok_weights = |d: &str| tensor_bytes(&Path::new(d).join("tokenizer/model.safetensors"));
+    let (own, other) = (p("wm_unit_own_tok"), p("wm_unit_tok2"));
+    assert_eq!(fine_tune(&unit, &own, None), ExitCode::SUCCESS);
+    assert_eq!(features(&own), features(&unit));
+    assert_eq!(tok_weights(&own), tok_weights(&unit));
+    assert_eq!(fine_tune(&unit, &other, Some(&tok2)), ExitCode::SUCCESS);
+    assert_ne!(features(&other), features(&unit));
+    assert_eq!(
+        tok_weights(&other),
+        tensor_bytes(&Path::new(&tok2).join("model.safetensors"))
+    );
+    // A raw checkpoint has no tokenizer to lend: refused.
+    assert_eq!(fine_tune(&raw, &p("wm_no_tok"), None), ExitCode::FAILURE);
+
     // Controllability, in-process (with the action loss gap) on both modes.
     for model in [&unit, &raw] {
         let out = p("control.json");

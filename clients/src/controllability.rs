@@ -658,6 +658,14 @@ mod tests {
         }
     }
 
+    /// The true simulator: renders the dot where the actions put it.
+    fn simulate(specs: Vec<RolloutSpec>) -> anyhow::Result<Vec<Vec<Frame>>> {
+        Ok(specs
+            .iter()
+            .map(|s| s.actions.iter().map(|&a| dot_frame(a)).collect())
+            .collect())
+    }
+
     fn setup() -> Setup<'static> {
         Setup {
             embodiment: "dot",
@@ -682,14 +690,7 @@ mod tests {
     #[test]
     fn the_true_simulator_scores_the_maximum_and_a_copying_model_zero() {
         let eps = episodes();
-        // The simulator itself: renders the dot where the actions put it.
-        let oracle = score_videos(&setup(), &eps, |specs| {
-            Ok(specs
-                .iter()
-                .map(|s| s.actions.iter().map(|&a| dot_frame(a)).collect())
-                .collect())
-        })
-        .unwrap();
+        let oracle = score_videos(&setup(), &eps, simulate).unwrap();
         assert_eq!(oracle.psnr_own_db.mean, PSNR_CAP);
         assert!(
             oracle.delta_psnr_db.mean > 50.0,
@@ -746,13 +747,7 @@ mod tests {
             })
             .map(|e| e.starting_at(4))
             .collect();
-        let oracle = score_videos(&setup(), &eps, |specs| {
-            Ok(specs
-                .iter()
-                .map(|s| s.actions.iter().map(|&a| dot_frame(a)).collect())
-                .collect())
-        })
-        .unwrap();
+        let oracle = score_videos(&setup(), &eps, simulate).unwrap();
         assert_eq!(oracle.psnr_own_db.mean, PSNR_CAP);
     }
 

@@ -299,9 +299,9 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         if path.is_file() {
             let counts: Vec<Vec<u64>> = serde_json::from_str(&std::fs::read_to_string(&path)?)
                 .with_context(|| format!("{}: not codebook usage counts", path.display()))?;
-            let usage = CodebookUsage::from_counts(counts, &model.vq.codebook_sizes())
+            restart
+                .restore_counts(counts)
                 .with_context(|| path.display().to_string())?;
-            restart.set_usage(usage)?;
         }
     }
     // The logged losses are reduced at log steps, so those must agree too.

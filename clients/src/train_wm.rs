@@ -23,6 +23,7 @@ use wmunit_model::wm::condition::raw_features;
 use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
+use wmunit_model::wm::pipeline::TOKENIZER_DIR;
 use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
@@ -44,7 +45,8 @@ pub struct WmArgs {
     /// Trained video autoencoder (`wmunit train autoencoder`).
     #[arg(long)]
     autoencoder: PathBuf,
-    /// UniT tokenizer checkpoint (modes `unit` and `action-tokenizer`).
+    /// UniT tokenizer checkpoint (modes `unit` and `action-tokenizer`). With `--init`, the
+    /// checkpoint's own by default; another one has its feature statistics measured anew.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// `unit` (UniT features, cross-attention), `raw` (raw actions, AdaLN) or `action-tokenizer`.
@@ -218,6 +220,37 @@ fn normalizer_for(
         ds.stats.get("action"),
         ds.modality.as_ref(),
     )?)
+}
+
+/// The tokenizer a tokenizer mode conditions on: `--tokenizer`, else `--init`'s own.
+fn tokenizer_dir(args: &WmArgs, cond: CondMode) -> anyhow::Result<Option<PathBuf>> {
+    if !cond.uses_tokenizer() {
+        return Ok(None);
+    }
+    match (&args.tokenizer, &args.init) {
+        (Some(dir), _) => Ok(Some(dir.clone())),
+        (None, Some(init)) if init.join(TOKENIZER_DIR).is_dir() => {
+            Ok(Some(init.join(TOKENIZER_DIR)))
+        }
+        (None, Some(init)) => bail!(
+            "--cond {cond} needs --tokenizer: --init {} has no {TOKENIZER_DIR}/",
+            init.display()
+        ),
+        (None, None) => bail!("--cond {cond} needs --tokenizer"),
+    }
+}
+
+/// Whether two tokenizer checkpoints hold the same weights and configuration.
+fn same_tokenizer(a: &Path, b: &Path) -> anyhow::Result<bool> {
+    if !b.is_dir() {
+        return Ok(false);
+    }
+    for file in ["model.safetensors", "config.json"] {
+        if file_hash(&a.join(file))? != file_hash(&b.join(file))? {
+            return Ok(false);
+        }
+    }
+    Ok(true)
 }
 
 /// FNV-1a of a file: names latent caches after the autoencoder weights that made them.
@@ -487,14 +520,21 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
     let autoencoder = Autoencoder::load(&args.autoencoder, &plain)?;
-    let tokenizer = match (&args.tokenizer, cond.uses_tokenizer()) {
-        (Some(dir), true) => Some(UnitTokenizer::load(dir, &plain)?.0),
-        (None, true) => bail!("--cond {cond} needs --tokenizer"),
-        (_, false) => None,
+    let tokenizer_dir = tokenizer_dir(&args, cond)?;
+    let tokenizer = match &tokenizer_dir {
+        Some(dir) => Some(UnitTokenizer::load(dir, &plain)?.0),
+        None => None,
     };
-    let tokenizer_norms: Vec<Normalizer> = match &args.tokenizer {
-        Some(dir) if cond.uses_tokenizer() => {
-            let p = dir.join(crate::train::NORMALIZERS_FILE);
+    let tokenizer_norms: Vec<Normalizer> = match &tokenizer_dir {
+        Some(dir) => {
+            // A world model keeps its tokenizer's normalisers beside it, not in tokenizer/.
+            let own = dir.join(crate::train::NORMALIZERS_FILE);
+            let p = match &args.init {
+                Some(init) if !own.is_file() && *dir == init.join(TOKENIZER_DIR) => {
+                    init.join(crate::train::NORMALIZERS_FILE)
+                }
+                _ => own,
+            };
             serde_json::from_str(
                 &std::fs::read_to_string(&p)
                     .with_context(|| format!("cannot read {}", p.display()))?,
@@ -509,20 +549,35 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
     let (sources, (w, h)) =
         load_sources(&args.data, &autoencoder, &tokenizer_norms, cache, &plain)?;
+    let measure_features = |adaln: bool| match &tokenizer {
+        Some(tok) => feature_statistics(
+            tok,
+            &sources,
+            args.horizon,
+            autoencoder.temporal_factor(),
+            args.seed,
+            adaln,
+        ),
+        None => Ok(UnitFeatures::default()),
+    };
     let mut config = match &args.init {
-        Some(dir) => WorldModel::load(dir, &plain)?.config,
+        Some(dir) => {
+            let mut config = WorldModel::load(dir, &plain)?.config;
+            if let Some(tok_dir) = &tokenizer_dir
+                && !same_tokenizer(tok_dir, &dir.join(TOKENIZER_DIR))?
+            {
+                // The DiT reads standardised features: a new tokenizer needs its own statistics.
+                config.unit_features = measure_features(config.unit_features.adaln)?;
+                eprintln!(
+                    "{} is not the tokenizer of --init {}: its feature statistics measured anew",
+                    tok_dir.display(),
+                    dir.display()
+                );
+            }
+            config
+        }
         None => {
-            let unit_features = match &tokenizer {
-                Some(tok) => feature_statistics(
-                    tok,
-                    &sources,
-                    args.horizon,
-                    autoencoder.temporal_factor(),
-                    args.seed,
-                    args.unit_adaln,
-                )?,
-                None => UnitFeatures::default(),
-            };
+            let unit_features = measure_features(args.unit_adaln)?;
             let (context_dim, frame_cond_dim) = cond.dit_widths(
                 tokenizer.as_ref().map(UnitTokenizer::feature_shape),
                 unit_features.adaln,

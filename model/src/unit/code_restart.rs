@@ -57,16 +57,10 @@ impl CodeRestart {
         &self.usage
     }
 
-    pub fn set_usage(&mut self, usage: CodebookUsage) -> Result<(), UnitError> {
-        let sizes = |u: &CodebookUsage| u.counts().iter().map(Vec::len).collect::<Vec<_>>();
-        if sizes(&usage) != sizes(&self.usage) {
-            return Err(UnitError::Input(format!(
-                "codebook usage for codebooks of {:?}, the model's are {:?}",
-                sizes(&usage),
-                sizes(&self.usage)
-            )));
-        }
-        self.usage = usage;
+    /// Restores the counts [`usage`](Self::usage) held, one vector per stage.
+    pub fn restore_counts(&mut self, counts: Vec<Vec<u64>>) -> Result<(), UnitError> {
+        let sizes: Vec<usize> = self.usage.counts().iter().map(Vec::len).collect();
+        self.usage = CodebookUsage::from_counts(counts, &sizes)?;
         Ok(())
     }
 
@@ -275,6 +269,17 @@ mod tests {
         assert_ne!(&w1[0..2], &w1[4..6]);
         // The counts start over: every code is dead again.
         assert!(restart.usage().counts().iter().flatten().all(|&c| c == 0));
+    }
+
+    #[test]
+    fn restored_counts_must_fit_the_codebooks() {
+        let mut restart = CodeRestart::new(&[stage(4, 100), stage(4, 100)]);
+        restart
+            .restore_counts(vec![vec![1, 0, 2, 0], vec![0; 4]])
+            .unwrap();
+        assert_eq!(restart.usage().counts()[0], vec![1, 0, 2, 0]);
+        let e = restart.restore_counts(vec![vec![0; 4]]).unwrap_err();
+        assert!(e.to_string().contains("[4, 4]"), "{e}");
     }
 
     #[test]
