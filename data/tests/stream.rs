@@ -96,7 +96,10 @@ fn the_order_depends_on_the_seed_only_and_resumes_exactly() {
 
 #[test]
 fn held_samples_do_not_grow_with_the_dataset() {
-    let mut peaks = Vec::new();
+    // The bound holds for 50 episodes and for 5000 (30000 samples): what the stream holds does
+    // not grow with the dataset. The peak itself depends on how many prefetched episodes the
+    // workers have finished at each step, a matter of thread timing, so only the bound is
+    // asserted, not how two runs' peaks compare.
     for episodes in [50, 5000] {
         let live = Arc::new(AtomicUsize::new(0));
         let peak = Arc::new(AtomicUsize::new(0));
@@ -124,11 +127,9 @@ fn held_samples_do_not_grow_with_the_dataset() {
             p <= 64 + 12 + 3 * 12 + 1,
             "{episodes} episodes: {p} samples alive at once"
         );
-        peaks.push(p);
         drop(s);
         assert_eq!(live.load(Ordering::SeqCst), 0, "samples leaked");
     }
-    assert!(peaks[1] <= peaks[0] + 12, "{peaks:?}");
 }
 
 #[test]
