@@ -158,3 +158,66 @@ fn encode_matches_the_official_outputs() {
     );
     assert!(!output.exists(), "no output on error");
 }
+
+/// The shipped tokenizer (`weights/unit-tokenizer-tabletop`) loads and is the one its MANIFEST
+/// entry describes: on fresh held-out episodes its codes reconstruct the actions far better than
+/// the step-500 tokenizer inside `weights/wm-unit-tabletop` (measured 0.03–0.04 against 0.40).
+#[test]
+fn the_shipped_tokenizer_reconstructs_held_out_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    for kind in ["human", "humanoid"] {
+        let generate = [
+            "data",
+            "gen",
+            "--out",
+            &p(kind),
+            "--embodiment",
+            kind,
+            "--episodes",
+            "3",
+            "--split",
+            "test",
+            "--seed",
+            "11",
+        ];
+        assert_eq!(run(&generate), std::process::ExitCode::SUCCESS);
+    }
+    let weights = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights");
+    let (shipped, old) = (
+        weights.join("unit-tokenizer-tabletop"),
+        weights.join("wm-unit-tabletop/tokenizer"),
+    );
+    let report = [
+        "tokenizer",
+        "report",
+        "--checkpoint",
+        shipped.to_str().unwrap(),
+        "--baseline",
+        old.to_str().unwrap(),
+        "--data",
+        &p("human"),
+        "--data",
+        &p("humanoid"),
+        "--out",
+        &p("report"),
+    ];
+    assert_eq!(run(&report), std::process::ExitCode::SUCCESS);
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("report/report.json")).unwrap(),
+    )
+    .unwrap();
+    let mse = |t: usize| -> Vec<f64> {
+        r["tokenizers"][t]["reconstruction"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["action_mse"].as_f64().unwrap())
+            .collect()
+    };
+    let (new, before) = (mse(0), mse(1));
+    assert_eq!(new.len(), 2, "{r}");
+    for (n, b) in new.iter().zip(&before) {
+        assert!(*n < 0.1 && *n < b / 4.0, "{new:?} against {before:?}");
+    }
+}
