@@ -232,7 +232,7 @@ fn train_world_models_and_run_the_demos() {
     tok2_args[7] = &tok2;
     tok2_args.extend(["--seed", "5"]);
     assert_eq!(run(&tok2_args), ExitCode::SUCCESS);
-    let fine_tune = |init: &str, out: &str, tokenizer: Option<&str>| {
+    let fine_tune_with = |init: &str, out: &str, tokenizer: Option<&str>, extra: &[&str]| {
         let mut args = vec![
             "train",
             "wm",
@@ -254,8 +254,11 @@ fn train_world_models_and_run_the_demos() {
             &cache,
         ];
         args.extend(tokenizer.iter().flat_map(|t| ["--tokenizer", t]));
+        args.extend(extra);
         run(&args)
     };
+    let fine_tune =
+        |init: &str, out: &str, tokenizer: Option<&str>| fine_tune_with(init, out, tokenizer, &[]);
     let features = |d: &str| {
         let cfg: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(Path::new(d).join("config.json")).unwrap(),
@@ -276,6 +279,37 @@ fn train_world_models_and_run_the_demos() {
     );
     // A raw checkpoint has no tokenizer to lend: refused.
     assert_eq!(fine_tune(&raw, &p("wm_no_tok"), None), ExitCode::FAILURE);
+    // Per-frame UniT features: `--init` splits the shared AdaLN weights into one copy per
+    // generated latent frame (never merged back); a new model can start with them; `raw` has
+    // no features to split.
+    let per_frame = ["--unit-per-frame", "true"];
+    let split = p("wm_unit_split");
+    assert_eq!(
+        fine_tune_with(&unit, &split, Some(&tok2), &per_frame),
+        ExitCode::SUCCESS
+    );
+    let fresh = p("wm_unit_per_frame");
+    assert_eq!(train("unit", &fresh, "1", &per_frame), ExitCode::SUCCESS);
+    for d in [&split, &fresh] {
+        let model = WorldModel::load(Path::new(d), &Device::flex()).unwrap();
+        let u = &model.config.unit_features;
+        assert!(u.adaln && u.per_frame, "{d}: {u:?}");
+        assert_eq!(
+            model.config.dit.frame_cond_dim,
+            model.latent_frames() * u.mean.len(),
+            "{d}"
+        );
+    }
+    assert_eq!(features(&split)["mean"], features(&other)["mean"]);
+    let merge = ["--unit-per-frame", "false"];
+    assert_eq!(
+        fine_tune_with(&split, &p("wm_unit_merged"), None, &merge),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        train("raw", &p("wm_raw_per_frame"), "1", &per_frame),
+        ExitCode::FAILURE
+    );
 
     // Controllability, in-process (with the action loss gap) on both modes.
     for model in [&unit, &raw] {

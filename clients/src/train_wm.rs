@@ -137,6 +137,12 @@ pub struct WmArgs {
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     unit_adaln: bool,
+    /// Modes with a tokenizer, with `--unit-adaln`: each generated latent frame reads the
+    /// features through its own weights instead of weights shared by the frames. With `--init`,
+    /// `true` splits a checkpoint's shared weights into per-frame copies (the same function at
+    /// the start); left out, `--init` keeps the checkpoint's choice.
+    #[arg(long, action = clap::ArgAction::Set)]
+    unit_per_frame: Option<bool>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -245,12 +251,37 @@ fn same_tokenizer(a: &Path, b: &Path) -> anyhow::Result<bool> {
     if !b.is_dir() {
         return Ok(false);
     }
-    for file in ["model.safetensors", "config.json"] {
-        if file_hash(&a.join(file))? != file_hash(&b.join(file))? {
-            return Ok(false);
-        }
+    let read = |dir: &Path, file: &str| {
+        let path = dir.join(file);
+        std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))
+    };
+    let config = |dir: &Path| -> anyhow::Result<serde_json::Value> {
+        let path = dir.join("config.json");
+        serde_json::from_slice(&read(dir, "config.json")?)
+            .with_context(|| format!("{} is not JSON", path.display()))
+    };
+    if config(a)? != config(b)? {
+        return Ok(false);
     }
-    Ok(true)
+    // The tensors, not the files: the same weights saved twice may order their header apart.
+    let (wa, wb) = (read(a, "model.safetensors")?, read(b, "model.safetensors")?);
+    let parse = |bytes: &[u8], dir: &Path| -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+        let st = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| anyhow::anyhow!("{}/model.safetensors: {e}", dir.display()))?;
+        let mut tensors: Vec<(String, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(name, t)| {
+                (
+                    format!("{name} {:?} {:?}", t.dtype(), t.shape()),
+                    t.data().to_vec(),
+                )
+            })
+            .collect();
+        tensors.sort();
+        Ok(tensors)
+    };
+    Ok(parse(&wa, a)? == parse(&wb, b)?)
 }
 
 /// FNV-1a of a file: names latent caches after the autoencoder weights that made them.
@@ -567,7 +598,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 && !same_tokenizer(tok_dir, &dir.join(TOKENIZER_DIR))?
             {
                 // The DiT reads standardised features: a new tokenizer needs its own statistics.
-                config.unit_features = measure_features(config.unit_features.adaln)?;
+                config.unit_features = UnitFeatures {
+                    per_frame: config.unit_features.per_frame,
+                    ..measure_features(config.unit_features.adaln)?
+                };
                 eprintln!(
                     "{} is not the tokenizer of --init {}: its feature statistics measured anew",
                     tok_dir.display(),
@@ -577,11 +611,15 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             config
         }
         None => {
-            let unit_features = measure_features(args.unit_adaln)?;
+            let unit_features = UnitFeatures {
+                per_frame: args.unit_per_frame.unwrap_or(false),
+                ..measure_features(args.unit_adaln)?
+            };
             let (context_dim, frame_cond_dim) = cond.dit_widths(
                 tokenizer.as_ref().map(UnitTokenizer::feature_shape),
-                unit_features.adaln,
+                &unit_features,
                 autoencoder.temporal_factor(),
+                args.horizon,
             );
             WmConfig {
                 cond,
@@ -653,6 +691,27 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         ),
         _ => false,
     };
+    // Only `--init` can disagree with the flag, as for the position input. The per-frame
+    // weights are split from the shared ones after the checkpoint is loaded.
+    let frames = args.horizon / autoencoder.temporal_factor();
+    let splits_frame_embed = match args.unit_per_frame {
+        Some(true) if !config.unit_features.per_frame => {
+            config.unit_features.per_frame = true;
+            true
+        }
+        Some(false) if config.unit_features.per_frame => bail!(
+            "--init {} reads UniT features per frame, --unit-per-frame false cannot merge them",
+            args.init.as_deref().unwrap_or(Path::new("")).display()
+        ),
+        _ => false,
+    };
+    if config.unit_features.per_frame && !(cond.uses_tokenizer() && config.unit_features.adaln) {
+        bail!("--unit-per-frame needs a mode with a tokenizer and --unit-adaln true");
+    }
+    let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
+    if splits_frame_embed {
+        config.dit.frame_cond_dim *= frames;
+    }
     if config.cond != cond {
         bail!(
             "--init {} is a `{}` model, --cond is `{cond}`",
@@ -708,10 +767,20 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         );
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
+        if splits_frame_embed {
+            model = DitConfig {
+                frame_cond_dim: unsplit_frame_cond_dim,
+                ..config.dit.clone()
+            }
+            .init(&device);
+        }
         // A position input being added is the one part the checkpoint may lack.
         let loaded = model
             .load_from(&mut SafetensorsStore::from_file(&path).allow_partial(adds_position))
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        if splits_frame_embed {
+            model = model.split_frame_embed(frames);
+        }
         if let Some((name, _)) = loaded
             .missing
             .iter()
@@ -724,10 +793,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         eprintln!(
             "fine-tuning from {}{}",
             dir.display(),
-            if adds_position {
-                " (position input added, starting at zero)"
-            } else {
-                ""
+            match (adds_position, splits_frame_embed) {
+                (true, true) => " (position input added at zero; UniT features split per frame)",
+                (true, false) => " (position input added, starting at zero)",
+                (false, true) =>
+                    " (UniT features split per frame, each a copy of the shared weights)",
+                (false, false) => "",
             }
         );
     } else {

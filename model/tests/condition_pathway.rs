@@ -166,7 +166,8 @@ impl Toy {
     fn dit_config(&self) -> DitConfig {
         let (context_dim, frame_cond_dim) = self.cond.dit_widths(
             self.tokenizer.as_ref().map(UnitTokenizer::feature_shape),
-            self.features.adaln,
+            &self.features,
+            HORIZON,
             HORIZON,
         );
         DitConfig {

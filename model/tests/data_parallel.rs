@@ -25,7 +25,8 @@ const HORIZON: usize = 4;
 const PER: usize = CHANNELS * GRID * GRID;
 
 fn config() -> DitConfig {
-    let (context_dim, frame_cond_dim) = CondMode::Raw.dit_widths(None, false, HORIZON);
+    let (context_dim, frame_cond_dim) =
+        CondMode::Raw.dit_widths(None, &Default::default(), HORIZON, HORIZON);
     DitConfig {
         latent_channels: CHANNELS,
         patch: 2,

@@ -14,7 +14,11 @@
 //! learns nothing (ΔPSNR 0.0 dB, standardised or not), while the raw-action mode, which drives
 //! AdaLN, reaches 2.3–9.4 dB depending on the seed. [`UnitFeatures`] therefore standardises the
 //! features with statistics measured on the training set and can add them, flattened, to every
-//! generated frame's AdaLN embedding beside the cross-attention (6.4 dB on the same task).
+//! generated frame's AdaLN embedding beside the cross-attention (6.4 dB on the same task). With
+//! `per_frame` each generated latent frame reads them through its own weights, as `raw` gives each
+//! frame its own actions (IRASim's and Cosmos' per-frame conditioning): one window's features
+//! describe the whole chunk, and an embedding shared by the frames cannot say which part of the
+//! motion is a frame's own.
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -60,17 +64,21 @@ impl CondMode {
     }
 
     /// `(context_dim, frame_cond_dim)` of the DiT for this mode, given the tokenizer's output
-    /// (`queries × dim` features; `None` for `raw`), whether its features also go to AdaLN, and
-    /// the autoencoder's frames per latent frame.
+    /// (`queries × dim` features; `None` for `raw`), how its features enter, the autoencoder's
+    /// frames per latent frame and the chunk's horizon.
     pub fn dit_widths(
         self,
         tokenizer: Option<(usize, usize)>,
-        adaln: bool,
+        features: &UnitFeatures,
         frames_per_latent: usize,
+        horizon: usize,
     ) -> (usize, usize) {
         match (self, tokenizer) {
             (CondMode::Raw, _) | (_, None) => (0, (frames_per_latent + 1) * UNIFIED_DIM),
-            (_, Some((q, d))) => (d, if adaln { q * d } else { 0 }),
+            (_, Some((q, d))) => (
+                d,
+                features.frame_cond_width(q * d, horizon / frames_per_latent),
+            ),
         }
     }
 
@@ -134,9 +142,20 @@ impl CondMode {
                 let per_frame = features.adaln.then(|| {
                     let flat = context.clone().reshape([b, 1, q * d]);
                     let frames = h / g;
-                    let mut parts = vec![flat.zeros_like()];
-                    parts.extend(std::iter::repeat_n(flat, frames));
-                    Tensor::cat(parts, 1)
+                    if features.per_frame {
+                        // Frame j ≥ 1: the features in block j − 1 of `frames` blocks, zeros elsewhere.
+                        let zeros = flat.zeros_like();
+                        let rows = (0..=frames).map(|j| {
+                            let blocks = (1..=frames)
+                                .map(|k| if k == j { flat.clone() } else { zeros.clone() });
+                            Tensor::cat(blocks.collect(), 2)
+                        });
+                        Tensor::cat(rows.collect(), 1)
+                    } else {
+                        let mut parts = vec![flat.zeros_like()];
+                        parts.extend(std::iter::repeat_n(flat, frames));
+                        Tensor::cat(parts, 1)
+                    }
                 });
                 Ok(DitCondition {
                     context: Some(context),
@@ -182,7 +201,8 @@ impl std::fmt::Display for CondMode {
 /// How UniT's `before_quant` features `[Q, D]` condition the DiT: standardised per element with
 /// the training set's mean and standard deviation (empty = as they are, for checkpoints made
 /// before), and with `adaln` also flattened into every generated frame's AdaLN embedding, beside
-/// the cross-attention.
+/// the cross-attention — through weights shared by the frames, or with `per_frame` each frame's
+/// own.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct UnitFeatures {
     /// `[Q·D]`.
@@ -193,6 +213,10 @@ pub struct UnitFeatures {
     pub std: Vec<f32>,
     #[serde(default)]
     pub adaln: bool,
+    /// With `adaln`: a generated latent frame's embedding input is `frames` blocks of `Q·D`, the
+    /// features in the frame's own block, so the first layer holds one weight matrix per frame.
+    #[serde(default)]
+    pub per_frame: bool,
 }
 
 impl UnitFeatures {
@@ -224,7 +248,18 @@ impl UnitFeatures {
             mean: mean.iter().map(|&m| m as f32).collect(),
             std: var.iter().map(|v| v.sqrt().max(floor) as f32).collect(),
             adaln,
+            per_frame: false,
         })
+    }
+
+    /// The DiT's per-frame condition width for `width = Q·D` features and `frames` generated
+    /// latent frames per chunk.
+    pub fn frame_cond_width(&self, width: usize, frames: usize) -> usize {
+        match (self.adaln, self.per_frame) {
+            (false, _) => 0,
+            (true, false) => width,
+            (true, true) => frames * width,
+        }
     }
 
     /// `features [B, Q, D]` standardised (unchanged without statistics).
@@ -296,6 +331,75 @@ impl ChunkBatch {
             embodiment_ids: crate::distributed::select(&self.embodiment_ids, 1, rows),
             horizon: self.horizon,
             frames_per_latent: self.frames_per_latent,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::unit::UnitTokenizer;
+    use crate::wm::tiny::tiny_unit_config;
+    use wmunit_data::rng::Rng;
+
+    /// With `per_frame` generated latent frame j reads the features in block j − 1 only; shared,
+    /// every generated frame reads them whole; the context frame reads nothing either way.
+    #[test]
+    fn per_frame_features_sit_in_each_frames_own_block() {
+        let device = Device::flex();
+        device.seed(3);
+        let tok = UnitTokenizer::init(&tiny_unit_config(), 16, 4, &device).unwrap();
+        let (horizon, g) = (8, 4);
+        let mut chunks = ChunkBatch::new(horizon, g);
+        let mut rng = Rng::new(5);
+        for _ in 0..2 {
+            let a: Vec<f32> = (0..horizon * UNIFIED_DIM)
+                .map(|_| rng.normal() as f32)
+                .collect();
+            let s: Vec<f32> = (0..UNIFIED_DIM).map(|_| rng.normal() as f32).collect();
+            chunks.push(&a, &s, 0);
+        }
+        let (q, d) = tok.feature_shape();
+        let w = q * d;
+        let flat: Vec<f32> = raw_features(&tok, &chunks)
+            .unwrap()
+            .into_data()
+            .try_into_vec_as()
+            .unwrap();
+        for per_frame in [false, true] {
+            let features = UnitFeatures {
+                adaln: true,
+                per_frame,
+                ..UnitFeatures::default()
+            };
+            let width = CondMode::Unit
+                .dit_widths(Some((q, d)), &features, g, horizon)
+                .1;
+            assert_eq!(width, if per_frame { 2 * w } else { w });
+            let c = CondMode::Unit
+                .condition(Some(&tok), &features, &chunks, &[true, true], &device)
+                .unwrap();
+            let f = c.per_frame.unwrap();
+            assert_eq!(f.dims(), [2, 3, width]);
+            let v: Vec<f32> = f.into_data().try_into_vec_as().unwrap();
+            for row in 0..2 {
+                let own = &flat[row * w..(row + 1) * w];
+                for j in 0..3 {
+                    let frame = &v[(row * 3 + j) * width..(row * 3 + j + 1) * width];
+                    let expected: Vec<f32> = match (j, per_frame) {
+                        (0, _) => vec![0.0; width],
+                        (_, false) => own.to_vec(),
+                        (_, true) => (1..=2)
+                            .flat_map(|k| if k == j { own.to_vec() } else { vec![0.0; w] })
+                            .collect(),
+                    };
+                    assert_eq!(
+                        frame,
+                        expected.as_slice(),
+                        "row {row} frame {j} per_frame {per_frame}"
+                    );
+                }
+            }
         }
     }
 }

@@ -12,7 +12,7 @@
 //! sample's noise level. The modulation and output layers start at zero (AdaLN-Zero): an
 //! untrained model predicts zero velocity.
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -285,6 +285,21 @@ impl DitBlock {
 }
 
 impl Dit {
+    /// The same network with its per-frame condition read through one weight matrix per frame:
+    /// the input grows from `W` to `frames` blocks of `W` (a frame's condition in its own block,
+    /// [`super::condition::UnitFeatures::per_frame`]) and each block starts as a copy of the
+    /// shared weights, so the function is unchanged until training tells the frames apart.
+    pub fn split_frame_embed(mut self, frames: usize) -> Dit {
+        if let Some(mlp) = &mut self.frame_embed {
+            let w = mlp.fc1.weight.val();
+            let device = w.device();
+            let w = Tensor::<2>::from_data(w.into_data(), &device);
+            mlp.fc1.weight = Param::from_tensor(Tensor::cat(vec![w; frames], 0));
+            self.config.frame_cond_dim *= frames;
+        }
+        self
+    }
+
     /// The velocity `v(x, τ)` for latents `x [B, T, C, h, w]` with per-frame times `tau [B, T]`.
     pub fn forward(&self, x: Tensor<5>, tau: Tensor<2>, cond: &DitCondition) -> Tensor<5> {
         let cfg = &self.config;
@@ -407,6 +422,51 @@ mod tests {
             c.forward_macs(2, 3, 4, 4, 8),
             2 * c.forward_macs(1, 3, 4, 4, 8)
         );
+    }
+
+    /// Split per-frame weights start as the shared ones: a frame's condition in its own block
+    /// gives what the shared network gives it.
+    #[test]
+    fn split_frame_embed_starts_as_the_shared_network() {
+        let device = Device::flex();
+        let mut dit = tiny(0, 5).init(&device);
+        dit.patch_out = LinearConfig::new(24, 16).init(&device);
+        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(24, 144).init(&device);
+        }
+        let x = Tensor::<5>::random([1, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let tau = Tensor::<2>::from_floats([[1.0, 0.4, 0.7]], &device);
+        let f = Tensor::<3>::random([1, 3, 5], Distribution::Normal(0.0, 1.0), &device);
+        let shared = dit.forward(
+            x.clone(),
+            tau.clone(),
+            &DitCondition {
+                context: None,
+                per_frame: Some(f.clone()),
+            },
+        );
+        let split = dit.split_frame_embed(3);
+        assert_eq!(split.config.frame_cond_dim, 15);
+        // Frame j's condition in block j.
+        let zeros = f.clone().narrow(1, 0, 1).zeros_like();
+        let rows: Vec<Tensor<3>> = (0..3)
+            .map(|j| {
+                let row = f.clone().narrow(1, j, 1);
+                let blocks = (0..3).map(|k| if k == j { row.clone() } else { zeros.clone() });
+                Tensor::cat(blocks.collect(), 2)
+            })
+            .collect();
+        let v = split.forward(
+            x,
+            tau,
+            &DitCondition {
+                context: None,
+                per_frame: Some(Tensor::cat(rows, 1)),
+            },
+        );
+        let diff = (v - shared).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "{diff}");
     }
 
     /// The position input starts as a no-op (so `--init` from a checkpoint without it keeps its

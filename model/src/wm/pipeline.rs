@@ -238,10 +238,12 @@ impl WorldModel {
             _ => {}
         }
         let feature_shape = tokenizer.as_ref().map(UnitTokenizer::feature_shape);
-        let widths =
-            config
-                .cond
-                .dit_widths(feature_shape, config.unit_features.adaln, frames_per_latent);
+        let widths = config.cond.dit_widths(
+            feature_shape,
+            &config.unit_features,
+            frames_per_latent,
+            config.horizon,
+        );
         if let Some((q, d)) = feature_shape {
             let u = &config.unit_features;
             if !(u.mean.is_empty() && u.std.is_empty())

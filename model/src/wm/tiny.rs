@@ -8,7 +8,7 @@ use wmunit_data::lerobot::FeatureStats;
 use wmunit_data::{Normalizer, Registry};
 
 use super::autoencoder::AutoencoderConfig;
-use super::condition::CondMode;
+use super::condition::{CondMode, UnitFeatures};
 use super::dit::DitConfig;
 use super::error::WmError;
 use super::flow::TimeSampling;
@@ -88,8 +88,9 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
     let (context_dim, frame_cond_dim) = cond.dit_widths(
         cond.uses_tokenizer()
             .then_some((unit.query_num, unit.vq_cfg.e_dim)),
-        false,
+        &UnitFeatures::default(),
         temporal_factor,
+        4,
     );
     WmConfig {
         cond,
