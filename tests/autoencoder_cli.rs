@@ -21,19 +21,7 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     let data = p("humanoid");
-    let generate = [
-        "data",
-        "gen",
-        "--out",
-        &data,
-        "--embodiment",
-        "humanoid",
-        "--episodes",
-        "2",
-        "--seed",
-        "5",
-    ];
-    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    common::generate_tabletop(&data, "humanoid", 2, false, 5);
     let ae = p("ae");
     let train_to = |out: &str, steps: &str, extra: &[&str]| {
         let mut args = vec![
@@ -220,21 +208,7 @@ fn the_shipped_autoencoder_reconstructs_held_out_episodes() {
     let shipped = shipped.to_str().unwrap();
     for kind in ["humanoid", "human"] {
         let data = p(kind);
-        let generate = [
-            "data",
-            "gen",
-            "--out",
-            &data,
-            "--embodiment",
-            kind,
-            "--episodes",
-            "2",
-            "--split",
-            "test",
-            "--seed",
-            "11",
-        ];
-        assert_eq!(run(&generate), ExitCode::SUCCESS);
+        common::generate_tabletop(&data, kind, 2, true, 11);
         let report = p(&format!("{kind}.json"));
         let eval = [
             "autoencoder",

@@ -3,6 +3,8 @@
 
 #![allow(clippy::unwrap_used)] // helpers of integration tests, not request paths
 
+mod common;
+
 use std::path::PathBuf;
 
 use safetensors::tensor::TensorView;
@@ -167,21 +169,7 @@ fn the_shipped_tokenizer_reconstructs_held_out_actions() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     for kind in ["human", "humanoid"] {
-        let generate = [
-            "data",
-            "gen",
-            "--out",
-            &p(kind),
-            "--embodiment",
-            kind,
-            "--episodes",
-            "3",
-            "--split",
-            "test",
-            "--seed",
-            "11",
-        ];
-        assert_eq!(run(&generate), std::process::ExitCode::SUCCESS);
+        common::generate_tabletop(&p(kind), kind, 3, true, 11);
     }
     let weights = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights");
     let (shipped, old) = (

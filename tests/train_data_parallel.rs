@@ -45,19 +45,7 @@ fn max_relative_difference(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) -
 fn two_ranks_train_like_one_process() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
-    let generate = [
-        "data",
-        "gen",
-        "--out",
-        &p("human"),
-        "--embodiment",
-        "human",
-        "--episodes",
-        "2",
-        "--seed",
-        "3",
-    ];
-    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    common::generate_tabletop(&p("human"), "human", 2, false, 3);
     let ae = [
         "train",
         "autoencoder",
@@ -198,19 +186,7 @@ fn without_dropout(v: &mut serde_json::Value) {
 fn two_ranks_train_the_tokenizer_like_one_process() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
-    let generate = [
-        "data",
-        "gen",
-        "--out",
-        &p("human"),
-        "--embodiment",
-        "human",
-        "--episodes",
-        "2",
-        "--seed",
-        "4",
-    ];
-    assert_eq!(run(&generate), ExitCode::SUCCESS);
+    common::generate_tabletop(&p("human"), "human", 2, false, 4);
     let data = p("human");
     let train = |out: &str, steps: &str, extra: &[&str]| {
         let mut args = vec![

@@ -8,7 +8,7 @@ mod common;
 use std::path::Path;
 use std::process::ExitCode;
 
-use common::{copy_dir, tensor_bytes};
+use common::{copy_dir, generate_tabletop, tensor_bytes};
 
 fn run(args: &[&str]) -> ExitCode {
     wmunit_cli::main_with_args(std::iter::once("wmunit").chain(args.iter().copied()))
@@ -19,21 +19,7 @@ fn train_and_resume() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     for kind in ["human", "humanoid"] {
-        assert_eq!(
-            run(&[
-                "data",
-                "gen",
-                "--out",
-                &p(kind),
-                "--embodiment",
-                kind,
-                "--episodes",
-                "3",
-                "--seed",
-                "1"
-            ]),
-            ExitCode::SUCCESS
-        );
+        generate_tabletop(&p(kind), kind, 3, false, 1);
     }
     let (out, human, humanoid) = (p("tok"), p("human"), p("humanoid"));
     let train_in = |out: &str, steps: &str, extra: &[&str]| {
@@ -218,21 +204,7 @@ fn train_and_resume() {
 fn autoencoder_trains_and_reports_reconstruction() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
-    assert_eq!(
-        run(&[
-            "data",
-            "gen",
-            "--out",
-            &p("d"),
-            "--embodiment",
-            "humanoid",
-            "--episodes",
-            "4",
-            "--seed",
-            "2"
-        ]),
-        ExitCode::SUCCESS
-    );
+    generate_tabletop(&p("d"), "humanoid", 4, false, 2);
     let args = [
         "train",
         "autoencoder",

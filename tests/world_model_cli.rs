@@ -11,7 +11,7 @@ use std::path::Path;
 use std::process::ExitCode;
 
 use burn::tensor::Device;
-use common::{copy_dir, tensor_bytes};
+use common::{copy_dir, generate_tabletop, tensor_bytes};
 use wmunit_model::wm::WorldModel;
 use wmunit_server::{RunningServer, ServerConfig};
 
@@ -39,19 +39,7 @@ fn train_world_models_and_run_the_demos() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     for kind in ["human", "humanoid"] {
-        let generate = [
-            "data",
-            "gen",
-            "--out",
-            &p(kind),
-            "--embodiment",
-            kind,
-            "--episodes",
-            "2",
-            "--seed",
-            "3",
-        ];
-        assert_eq!(run(&generate), ExitCode::SUCCESS);
+        generate_tabletop(&p(kind), kind, 2, false, 3);
     }
     let (human, humanoid) = (p("human"), p("humanoid"));
     let ae = [

@@ -2,6 +2,34 @@
 #![allow(dead_code)]
 
 use std::path::Path;
+use std::process::ExitCode;
+
+/// `wmunit data gen` of `episodes` tabletop episodes of `embodiment` (`human` or `humanoid`)
+/// into `out`, from `seed`, of the test split with `test`.
+pub fn generate_tabletop(out: &str, embodiment: &str, episodes: usize, test: bool, seed: u64) {
+    let (episodes, seed) = (episodes.to_string(), seed.to_string());
+    let mut args = vec![
+        "wmunit",
+        "data",
+        "gen",
+        "--out",
+        out,
+        "--embodiment",
+        embodiment,
+        "--episodes",
+        &episodes,
+        "--seed",
+        &seed,
+    ];
+    if test {
+        args.extend(["--split", "test"]);
+    }
+    assert_eq!(
+        wmunit_cli::main_with_args(args.iter().copied()),
+        ExitCode::SUCCESS,
+        "data gen {embodiment} into {out}"
+    );
+}
 
 /// Recursive copy of a checkpoint directory.
 pub fn copy_dir(from: &Path, to: &Path) {
