@@ -199,6 +199,14 @@ fn train_world_models_and_run_the_demos() {
         train("raw", &p("wm_group_bad"), "1", &bad_group),
         ExitCode::FAILURE
     );
+    // A unit checkpoint's tokenizer/ is a whole tokenizer checkpoint, normalisers included.
+    let norms = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("normalizers.json")).unwrap()).unwrap()
+    };
+    assert_eq!(
+        norms(&Path::new(&unit).join("tokenizer")),
+        norms(Path::new(&tok_dir))
+    );
     // New unit checkpoints standardise UniT's features and also feed them to AdaLN.
     let cfg: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(Path::new(&unit).join("config.json")).unwrap(),

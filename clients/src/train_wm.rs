@@ -35,6 +35,7 @@ use crate::latent_store::{EpisodeLatents, LatentStore};
 use wmunit_model::distributed::{Collective, rows_of, select};
 use wmunit_train::{
     Evaluation, Gradients, Progress, RunState, Schedule, Settings, Task, TrainLoop, resume_files,
+    write_atomic,
 };
 
 #[derive(Args)]
@@ -558,7 +559,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     };
     let tokenizer_norms: Vec<Normalizer> = match &tokenizer_dir {
         Some(dir) => {
-            // A world model keeps its tokenizer's normalisers beside it, not in tokenizer/.
+            // Checkpoints saved before `train wm` wrote tokenizer/normalizers.json keep only the
+            // world model's own beside it.
             let own = dir.join(crate::train::NORMALIZERS_FILE);
             let p = match &args.init {
                 Some(init) if !own.is_file() && *dir == init.join(TOKENIZER_DIR) => {
@@ -846,6 +848,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         autoencoder,
         tokenizer,
         norms,
+        tokenizer_norms: tokenizer_norms.clone(),
         ema,
         latent_shape,
         plain: plain.clone(),
@@ -878,6 +881,9 @@ struct WmTask<'a> {
     autoencoder: Autoencoder,
     tokenizer: Option<UnitTokenizer>,
     norms: Vec<Normalizer>,
+    /// The tokenizer's own normalisers, saved in the checkpoint's `tokenizer/` so that it is a
+    /// whole tokenizer checkpoint (every embodiment it knows, not only this run's data).
+    tokenizer_norms: Vec<Normalizer>,
     /// The weights checkpoints hold and evaluation rolls out.
     ema: Dit,
     /// `(C, h, w)` of one latent frame.
@@ -1057,6 +1063,12 @@ impl Task<Dit> for WmTask<'_> {
 
     fn save(&mut self, _model: &Dit, out: &Path, _done: usize) -> anyhow::Result<()> {
         self.assemble()?.save(out)?;
+        if self.tokenizer.is_some() {
+            write_atomic(
+                &out.join(TOKENIZER_DIR).join(crate::train::NORMALIZERS_FILE),
+                serde_json::to_string_pretty(&self.tokenizer_norms)?.as_bytes(),
+            )?;
+        }
         // The older weights-only file is stale once resume files exist (a resume reads those
         // first); until the loop has written them it is what a resume needs.
         if out.join(resume_files::RAW_FILE).is_file() {
