@@ -306,6 +306,25 @@ fn train_world_models_and_run_the_demos() {
         train("raw", &p("wm_raw_per_frame"), "1", &per_frame),
         ExitCode::FAILURE
     );
+    // The state beside the features: a new model's choice, kept by `--init`.
+    let stated = p("wm_unit_state");
+    let state = ["--unit-per-frame", "true", "--unit-state", "true"];
+    assert_eq!(train("unit", &stated, "1", &state), ExitCode::SUCCESS);
+    let model = WorldModel::load(Path::new(&stated), &Device::flex()).unwrap();
+    assert!(model.config.unit_features.state);
+    assert_eq!(
+        model.config.dit.frame_cond_dim,
+        model.latent_frames() * model.config.unit_features.mean.len() + wmunit_data::UNIFIED_DIM
+    );
+    assert_eq!(
+        fine_tune_with(
+            &split,
+            &p("wm_unit_add_state"),
+            None,
+            &["--unit-state", "true"]
+        ),
+        ExitCode::FAILURE
+    );
 
     // Controllability, in-process (with the action loss gap) on both modes.
     for model in [&unit, &raw] {

@@ -144,6 +144,11 @@ pub struct WmArgs {
     /// the start); left out, `--init` keeps the checkpoint's choice.
     #[arg(long, action = clap::ArgAction::Set)]
     unit_per_frame: Option<bool>,
+    /// Modes with a tokenizer, with `--unit-adaln`: the chunk's state beside the features in
+    /// every frame's AdaLN input (UniT's decoder reads the state beside its tokens). A new
+    /// model's choice; `--init` keeps the checkpoint's.
+    #[arg(long, action = clap::ArgAction::Set)]
+    unit_state: Option<bool>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -602,6 +607,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 // The DiT reads standardised features: a new tokenizer needs its own statistics.
                 config.unit_features = UnitFeatures {
                     per_frame: config.unit_features.per_frame,
+                    state: config.unit_features.state,
                     ..measure_features(config.unit_features.adaln)?
                 };
                 eprintln!(
@@ -615,6 +621,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         None => {
             let unit_features = UnitFeatures {
                 per_frame: args.unit_per_frame.unwrap_or(false),
+                state: args.unit_state.unwrap_or(false),
                 ..measure_features(args.unit_adaln)?
             };
             let (context_dim, frame_cond_dim) = cond.dit_widths(
@@ -707,11 +714,30 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         ),
         _ => false,
     };
-    if config.unit_features.per_frame && !(cond.uses_tokenizer() && config.unit_features.adaln) {
-        bail!("--unit-per-frame needs a mode with a tokenizer and --unit-adaln true");
+    if let Some(state) = args.unit_state
+        && state != config.unit_features.state
+    {
+        bail!(
+            "--init {} was trained {} the state input, --unit-state {state} cannot change that",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            if config.unit_features.state {
+                "with"
+            } else {
+                "without"
+            }
+        );
+    }
+    let u = &config.unit_features;
+    if (u.per_frame || u.state) && !(cond.uses_tokenizer() && u.adaln) {
+        bail!(
+            "--unit-per-frame and --unit-state need a mode with a tokenizer and --unit-adaln true"
+        );
     }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
     if splits_frame_embed {
+        if config.unit_features.state {
+            bail!("--unit-per-frame true cannot split a checkpoint with a state input");
+        }
         config.dit.frame_cond_dim *= frames;
     }
     if config.cond != cond {

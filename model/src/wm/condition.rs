@@ -142,7 +142,7 @@ impl CondMode {
                 let per_frame = features.adaln.then(|| {
                     let flat = context.clone().reshape([b, 1, q * d]);
                     let frames = h / g;
-                    if features.per_frame {
+                    let embedding = if features.per_frame {
                         // Frame j ≥ 1: the features in block j − 1 of `frames` blocks, zeros elsewhere.
                         let zeros = flat.zeros_like();
                         let rows = (0..=frames).map(|j| {
@@ -155,7 +155,21 @@ impl CondMode {
                         let mut parts = vec![flat.zeros_like()];
                         parts.extend(std::iter::repeat_n(flat, frames));
                         Tensor::cat(parts, 1)
+                    };
+                    if !features.state {
+                        return embedding;
                     }
+                    // Every frame, the context frame too (as in `raw`), gets the chunk's state.
+                    let state: Vec<f32> = (0..b)
+                        .flat_map(|row| {
+                            let s = &chunks.state[row * u..(row + 1) * u];
+                            let m = mask(row);
+                            (0..=frames).flat_map(move |_| s.iter().map(move |x| x * m))
+                        })
+                        .collect();
+                    let state =
+                        Tensor::<3>::from_data(TensorData::new(state, [b, frames + 1, u]), device);
+                    Tensor::cat(vec![embedding, state], 2)
                 });
                 Ok(DitCondition {
                     context: Some(context),
@@ -217,6 +231,11 @@ pub struct UnitFeatures {
     /// features in the frame's own block, so the first layer holds one weight matrix per frame.
     #[serde(default)]
     pub per_frame: bool,
+    /// With `adaln`: the chunk's state (normalised, unified layout) beside the features in every
+    /// frame's embedding input. UniT's action decoder reads the state beside the tokens, so the
+    /// tokens need not carry the absolute pose; the DiT then gets what the decoder gets.
+    #[serde(default)]
+    pub state: bool,
 }
 
 impl UnitFeatures {
@@ -249,16 +268,18 @@ impl UnitFeatures {
             std: var.iter().map(|v| v.sqrt().max(floor) as f32).collect(),
             adaln,
             per_frame: false,
+            state: false,
         })
     }
 
     /// The DiT's per-frame condition width for `width = Q·D` features and `frames` generated
     /// latent frames per chunk.
     pub fn frame_cond_width(&self, width: usize, frames: usize) -> usize {
+        let state = if self.state { UNIFIED_DIM } else { 0 };
         match (self.adaln, self.per_frame) {
             (false, _) => 0,
-            (true, false) => width,
-            (true, true) => frames * width,
+            (true, false) => width + state,
+            (true, true) => frames * width + state,
         }
     }
 
@@ -372,6 +393,30 @@ mod tests {
                 per_frame,
                 ..UnitFeatures::default()
             };
+            // The state, when asked for, follows the features in every frame.
+            let with_state = UnitFeatures {
+                state: true,
+                ..features.clone()
+            };
+            let c = CondMode::Unit
+                .condition(Some(&tok), &with_state, &chunks, &[true, false], &device)
+                .unwrap();
+            let f = c.per_frame.unwrap();
+            let width = CondMode::Unit
+                .dit_widths(Some((q, d)), &with_state, g, horizon)
+                .1;
+            assert_eq!(f.dims(), [2, 3, width]);
+            let v: Vec<f32> = f.into_data().try_into_vec_as().unwrap();
+            for j in 0..3 {
+                let tail = |row: usize| {
+                    &v[(row * 3 + j + 1) * width - UNIFIED_DIM..(row * 3 + j + 1) * width]
+                };
+                assert_eq!(tail(0), &chunks.state[..UNIFIED_DIM], "frame {j}");
+                assert!(
+                    tail(1).iter().all(|&x| x == 0.0),
+                    "a dropped row keeps no state"
+                );
+            }
             let width = CondMode::Unit
                 .dit_widths(Some((q, d)), &features, g, horizon)
                 .1;
