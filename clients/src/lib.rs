@@ -21,6 +21,7 @@ mod eval_server;
 mod generator;
 mod interact;
 mod latent_store;
+mod linear_probe;
 mod object_position;
 mod policy;
 mod policy_eval;

@@ -28,6 +28,7 @@ use wmunit_video::Frame;
 use crate::train::images_to_tensor;
 
 use crate::alignment::{Alignment, alignment, pca2};
+use crate::linear_probe::held_out_r2;
 
 #[derive(Args)]
 pub struct ReportArgs {
@@ -77,6 +78,43 @@ struct Reconstruction {
     /// prediction of the goal frame's features and the real ones (0 = exact, 1 = unrelated).
     /// Only for tokenizers over the shipped AlexNet trunk.
     vision_loss: Option<f64>,
+    /// Held-out R² of a linear probe from `before_quant` to the window's state (the absolute
+    /// pose at its start), to its last action (the absolute pose at its end) and to their
+    /// difference (the motion): which of them a world model conditioned on the features alone
+    /// can read ([`crate::linear_probe`]).
+    probe_r2: Probe,
+}
+
+#[derive(Debug, Serialize)]
+struct Probe {
+    state: Option<f64>,
+    last_action: Option<f64>,
+    motion: Option<f64>,
+}
+
+impl Probe {
+    /// The three probes of `features` on `windows` (the real dimensions only).
+    fn of(features: &[Vec<f32>], windows: &[&Window]) -> Probe {
+        let a = wmunit_data::UNIFIED_DIM;
+        let (mut state, mut last, mut motion) = (Vec::new(), Vec::new(), Vec::new());
+        for w in windows {
+            let h = w.actions.len() / a;
+            let real: Vec<usize> = (0..a).filter(|&i| w.action_mask[i]).collect();
+            let end = &w.actions[(h - 1) * a..h * a];
+            state.push(real.iter().map(|&i| w.state[i]).collect::<Vec<f32>>());
+            last.push(real.iter().map(|&i| end[i]).collect::<Vec<f32>>());
+            motion.push(
+                real.iter()
+                    .map(|&i| end[i] - w.state[i])
+                    .collect::<Vec<f32>>(),
+            );
+        }
+        Probe {
+            state: held_out_r2(features, &state),
+            last_action: held_out_r2(features, &last),
+            motion: held_out_r2(features, &motion),
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -266,7 +304,6 @@ fn encode(
     }
     let (mse, noisy_mse) = (se / n.max(1.0), se_noisy / n.max(1.0));
     Ok(Encoded {
-        features,
         reconstruction: Reconstruction {
             embodiment: embodiment.into(),
             windows: windows.len(),
@@ -276,7 +313,9 @@ fn encode(
             noise_ratio: noisy_mse / mse.max(1e-12),
             feature_drift: drift / windows.len().max(1) as f64,
             vision_loss: backbone.map(|_| vision / windows.len().max(1) as f64),
+            probe_r2: Probe::of(&features, windows),
         },
+        features,
     })
 }
 
@@ -446,6 +485,22 @@ fn print(report: &Report, sources: &[Source; 2]) {
                 r.noise_ratio,
                 r.feature_drift,
                 r.vision_loss.map_or("-".into(), |v| format!("{v:.4}"))
+            );
+        }
+    }
+    println!(
+        "  {:<40} {:>10} {:>12} {:>10}",
+        "linear probe, held-out R²", "state", "last action", "motion"
+    );
+    let r2 = |v: Option<f64>| v.map_or("-".into(), |x| format!("{x:.3}"));
+    for t in &report.tokenizers {
+        for r in &t.reconstruction {
+            println!(
+                "  {:<40} {:>10} {:>12} {:>10}",
+                format!("{} on {}", t.checkpoint, r.embodiment),
+                r2(r.probe_r2.state),
+                r2(r.probe_r2.last_action),
+                r2(r.probe_r2.motion)
             );
         }
     }

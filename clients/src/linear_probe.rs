@@ -1,0 +1,133 @@
+//! How linearly a target can be read from features: ridge regression fitted on one half of the
+//! rows, R² on the other. `tokenizer report` asks it whether UniT's features carry the absolute
+//! pose (the state, a window's last action) or only the motion (last action − state), the
+//! question behind `unit` trailing `raw` as a world-model condition.
+
+/// Ridge weight relative to the mean diagonal of `XᵀX` (scale-free, small: a probe, not a model).
+const RIDGE: f64 = 1e-3;
+
+/// R² of a ridge fit of `targets` (one row per feature row, each `k` wide) from `features`,
+/// fitted on the even rows and scored on the odd ones, over all `k` outputs pooled
+/// (1 − Σ residual² / Σ (y − mean)²). `None` with fewer than 4 rows or a constant target.
+pub fn held_out_r2(features: &[Vec<f32>], targets: &[Vec<f32>]) -> Option<f64> {
+    let n = features.len().min(targets.len());
+    if n < 4 {
+        return None;
+    }
+    let d = features[0].len() + 1; // a bias column
+    let k = targets[0].len();
+    let row = |i: usize| -> Vec<f64> {
+        let mut x: Vec<f64> = features[i].iter().map(|&v| f64::from(v)).collect();
+        x.push(1.0);
+        x
+    };
+    let (fit, test): (Vec<usize>, Vec<usize>) = (0..n).partition(|i| i % 2 == 0);
+    // Normal equations (XᵀX + λI) W = XᵀY on the fitting half.
+    let mut xtx = vec![0.0f64; d * d];
+    let mut xty = vec![0.0f64; d * k];
+    for &i in &fit {
+        let x = row(i);
+        for a in 0..d {
+            for b in 0..d {
+                xtx[a * d + b] += x[a] * x[b];
+            }
+            for (c, &y) in targets[i].iter().enumerate() {
+                xty[a * k + c] += x[a] * f64::from(y);
+            }
+        }
+    }
+    let diag = (0..d).map(|a| xtx[a * d + a]).sum::<f64>() / d as f64;
+    for a in 0..d - 1 {
+        xtx[a * d + a] += RIDGE * diag.max(1e-12);
+    }
+    let w = solve(xtx, xty, d, k)?;
+    let mut mean = vec![0.0f64; k];
+    for &i in &test {
+        for (m, &y) in mean.iter_mut().zip(&targets[i]) {
+            *m += f64::from(y) / test.len() as f64;
+        }
+    }
+    let (mut residual, mut total) = (0.0f64, 0.0f64);
+    for &i in &test {
+        let x = row(i);
+        for c in 0..k {
+            let pred: f64 = (0..d).map(|a| x[a] * w[a * k + c]).sum();
+            let y = f64::from(targets[i][c]);
+            residual += (y - pred).powi(2);
+            total += (y - mean[c]).powi(2);
+        }
+    }
+    (total > 1e-12).then(|| 1.0 - residual / total)
+}
+
+/// `A X = B` for symmetric positive definite `A [d, d]` and `B [d, k]` (Cholesky).
+fn solve(mut a: Vec<f64>, mut b: Vec<f64>, d: usize, k: usize) -> Option<Vec<f64>> {
+    for j in 0..d {
+        let mut s = a[j * d + j];
+        for p in 0..j {
+            s -= a[j * d + p] * a[j * d + p];
+        }
+        if s <= 0.0 || !s.is_finite() {
+            return None;
+        }
+        let l = s.sqrt();
+        a[j * d + j] = l;
+        for i in j + 1..d {
+            let mut s = a[i * d + j];
+            for p in 0..j {
+                s -= a[i * d + p] * a[j * d + p];
+            }
+            a[i * d + j] = s / l;
+        }
+    }
+    for c in 0..k {
+        // L y = b, then Lᵀ x = y.
+        for i in 0..d {
+            let mut s = b[i * k + c];
+            for p in 0..i {
+                s -= a[i * d + p] * b[p * k + c];
+            }
+            b[i * k + c] = s / a[i * d + i];
+        }
+        for i in (0..d).rev() {
+            let mut s = b[i * k + c];
+            for p in i + 1..d {
+                s -= a[p * d + i] * b[p * k + c];
+            }
+            b[i * k + c] = s / a[i * d + i];
+        }
+    }
+    Some(b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmunit_data::rng::Rng;
+
+    fn rows(n: usize, d: usize, rng: &mut Rng) -> Vec<Vec<f32>> {
+        (0..n)
+            .map(|_| (0..d).map(|_| rng.normal() as f32).collect())
+            .collect()
+    }
+
+    #[test]
+    fn a_linear_target_is_read_and_noise_is_not() {
+        let mut rng = Rng::new(1);
+        let x = rows(4000, 6, &mut rng);
+        let linear: Vec<Vec<f32>> = x
+            .iter()
+            .map(|r| vec![2.0 * r[0] - r[3] + 0.5, r[1] + r[2]])
+            .collect();
+        let r2 = held_out_r2(&x, &linear).unwrap();
+        assert!(r2 > 0.999, "{r2}");
+        let unrelated = rows(4000, 2, &mut rng);
+        let r2 = held_out_r2(&x, &unrelated).unwrap();
+        assert!(r2 < 0.01, "{r2}");
+        // Half the variance explained: y = x₀ + independent noise of the same size.
+        let half: Vec<Vec<f32>> = x.iter().map(|r| vec![r[0] + rng.normal() as f32]).collect();
+        let r2 = held_out_r2(&x, &half).unwrap();
+        assert!((r2 - 0.5).abs() < 0.05, "{r2}");
+        assert_eq!(held_out_r2(&x[..3], &linear[..3]), None);
+    }
+}
