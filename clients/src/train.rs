@@ -289,11 +289,7 @@ fn train_tokenizer(args: &TokenizerArgs) -> anyhow::Result<()> {
         // The same weights again, now with the parameter ids the optimizer state is keyed by.
         let restored;
         (optim, restored) = resume_files::restore(&args.out, &mut model, optim)?;
-        eprintln!(
-            "resuming {} at step {first_step} ({})",
-            args.out.display(),
-            restored.describe()
-        );
+        restored.announce(&args.out, first_step);
         // The codes counted since the last restart (absent in checkpoints that predate it).
         let path = args.out.join(CODE_USAGE_FILE);
         if path.is_file() {

@@ -445,11 +445,7 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             let mut model = Autoencoder::load(&args.out, &device)?;
             let restored;
             (optim, restored) = resume_files::restore(&args.out, &mut model, optim)?;
-            eprintln!(
-                "resuming {} at step {step} ({})",
-                args.out.display(),
-                restored.describe()
-            );
+            restored.announce(&args.out, step);
             model
         }
         None => match &args.init {
@@ -644,10 +640,12 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
 
     fn save(&mut self, model: &Autoencoder, out: &Path, done: usize) -> anyhow::Result<()> {
         let mut valid = model.valid();
-        let report = match self.report.take().filter(|r| r.step == done) {
-            Some(r) => r,
-            None => evaluate(&valid, &self.eval_episodes, &self.plain, done)?,
-        };
+        // The loop evaluates at every save (`eval_every` is `save_every`), just before it.
+        let report = self
+            .report
+            .take()
+            .filter(|r| r.step == done)
+            .ok_or_else(|| anyhow::anyhow!("no evaluation at step {done} to save beside"))?;
         if done == self.args.steps {
             // Unit-variance latents for the diffusion model (the std was measured on latents
             // already multiplied by the current scale, e.g. one inherited through --init).

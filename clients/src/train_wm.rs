@@ -788,11 +788,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("{}: {e}", legacy.display()))?;
         }
         ema = WorldModel::load(&args.out, &plain)?.into_dit();
-        eprintln!(
-            "resuming {} at step {step} ({})",
-            args.out.display(),
-            restored.describe()
-        );
+        restored.announce(&args.out, step);
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         if splits_frame_embed {

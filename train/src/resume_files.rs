@@ -45,12 +45,13 @@ pub enum Restored {
 }
 
 impl Restored {
-    /// For the trainers' "resuming ..." line.
-    pub fn describe(self) -> &'static str {
-        match self {
+    /// The trainers' "resuming ..." line, on stderr.
+    pub fn announce(self, out: &Path, step: usize) {
+        let moments = match self {
             Restored::Exact => "AdamW's moments restored",
             _ => "no optimizer state in the checkpoint: AdamW's moments restart",
-        }
+        };
+        eprintln!("resuming {} at step {step} ({moments})", out.display());
     }
 }
 
