@@ -109,10 +109,12 @@ impl Probe {
                     .collect::<Vec<f32>>(),
             );
         }
+        // Fitted on the even episodes, scored on the odd ones.
+        let episodes: Vec<usize> = windows.iter().map(|w| w.episode).collect();
         Probe {
-            state: held_out_r2(features, &state),
-            last_action: held_out_r2(features, &last),
-            motion: held_out_r2(features, &motion),
+            state: held_out_r2(features, &state, &episodes),
+            last_action: held_out_r2(features, &last, &episodes),
+            motion: held_out_r2(features, &motion, &episodes),
         }
     }
 }
