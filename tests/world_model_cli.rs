@@ -326,6 +326,32 @@ fn train_world_models_and_run_the_demos() {
         ExitCode::FAILURE
     );
 
+    // The condition readout: a new model's head, as wide as a latent frame; the checkpoint
+    // serves like any other (the head is training-only); `--init` cannot add one.
+    let read = p("wm_unit_readout");
+    assert_eq!(
+        train("unit", &read, "1", &["--readout-weight", "0.5"]),
+        ExitCode::SUCCESS
+    );
+    let model = WorldModel::load(Path::new(&read), &Device::flex()).unwrap();
+    assert_eq!(model.config.train_readout_weight, 0.5);
+    let [c, h, w] = [
+        model.config.dit.latent_channels,
+        model.config.height / model.autoencoder.config.spatial_factor(),
+        model.config.width / model.autoencoder.config.spatial_factor(),
+    ];
+    assert_eq!(model.config.dit.readout_dim, c * h * w);
+    assert!(model.dit().readout.is_some());
+    assert_eq!(
+        fine_tune_with(
+            &unit,
+            &p("wm_unit_add_readout"),
+            None,
+            &["--readout-weight", "1"]
+        ),
+        ExitCode::FAILURE
+    );
+
     // Controllability, in-process (with the action loss gap) on both modes.
     for model in [&unit, &raw] {
         let out = p("control.json");

@@ -24,7 +24,9 @@ use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::pipeline::TOKENIZER_DIR;
-use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
+use wmunit_model::wm::train::{
+    ContextNoise, ema_update, flow_matching_losses_with, readout_losses,
+};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
     SamplerConfig, UnitFeatures, WmConfig, WorldModel,
@@ -134,6 +136,12 @@ pub struct WmArgs {
     /// its change from the context relative to the sample's mean change (0 = plain loss).
     #[arg(long)]
     moving_weight: Option<f64>,
+    /// Condition readout: a linear head on each generated frame's condition embedding learns
+    /// to predict the frame's latent change from the context, with weight λ in the loss (0 =
+    /// none). A new model with λ > 0 gets the head (training only; rollouts never read it);
+    /// with `--init`, λ may change only on a checkpoint that has one.
+    #[arg(long)]
+    readout_weight: Option<f64>,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -644,6 +652,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     rope_theta: 10_000.0,
                     context_input: args.context_input,
                     position_input: args.position_input.unwrap_or(false),
+                    readout_dim: if args.readout_weight.unwrap_or(0.0) > 0.0 {
+                        let f = autoencoder.config.spatial_factor();
+                        autoencoder.config.latent_channels * (h as usize / f) * (w as usize / f)
+                    } else {
+                        0
+                    },
                 },
                 height: h as usize,
                 width: w as usize,
@@ -669,6 +683,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 context: ContextSource::Frame,
                 train_group_context: 0.0,
                 train_moving_weight: 0.0,
+                train_readout_weight: 0.0,
             }
         }
     };
@@ -678,6 +693,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         (args.sample_context_noise, &mut config.context_noise),
         (args.group_context, &mut config.train_group_context),
         (args.moving_weight, &mut config.train_moving_weight),
+        (args.readout_weight, &mut config.train_readout_weight),
     ] {
         // Ranges are checked with the whole config when the model is assembled.
         if let Some(v) = value {
@@ -690,6 +706,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         } else {
             ContextSource::Frame
         };
+    }
+    if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
+        bail!(
+            "--readout-weight {} needs a condition readout, and --init {} was made without one",
+            config.train_readout_weight,
+            args.init.as_deref().unwrap_or(Path::new("")).display()
+        );
     }
     // Only `--init` can disagree with the flag: a new model took it above.
     let adds_position = match args.position_input {
@@ -1010,7 +1033,13 @@ impl Task<Dit> for WmTask<'_> {
             &keep,
             device,
         )?;
-        let loss = flow_matching_losses_with(
+        let readout = if config.train_readout_weight > 0.0 {
+            readout_losses(model, latents.clone(), &cond_in)?
+                .map(|r| r.mean() * config.train_readout_weight)
+        } else {
+            None
+        };
+        let flow = flow_matching_losses_with(
             model,
             latents,
             &cond_in,
@@ -1020,6 +1049,10 @@ impl Task<Dit> for WmTask<'_> {
             config.train_moving_weight,
         )
         .mean();
+        let loss = match readout {
+            Some(r) => flow + r,
+            None => flow,
+        };
         let value = f64::from(loss.clone().into_scalar::<f32>());
         Ok(Gradients {
             grads: GradientsParams::from_grads(loss.backward(), model),

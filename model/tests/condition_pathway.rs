@@ -182,6 +182,7 @@ impl Toy {
             rope_theta: 10_000.0,
             context_input: false,
             position_input: false,
+            readout_dim: 0,
         }
     }
 

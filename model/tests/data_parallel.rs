@@ -39,6 +39,7 @@ fn config() -> DitConfig {
         rope_theta: 10_000.0,
         context_input: true,
         position_input: false,
+        readout_dim: 0,
     }
 }
 

@@ -49,6 +49,14 @@ pub struct DitConfig {
     /// to a trained checkpoint (`train wm --init`) starts from the same function.
     #[serde(default)]
     pub position_input: bool,
+    /// Width of the condition readout (0 = none): a linear head on each frame's condition
+    /// embedding `MLP(c_t)`, trained to predict that frame's latent change from the context
+    /// (`wm::train::readout_losses`). Training only; rollouts never read it. The flow loss
+    /// reaches the condition MLP through every block's modulation, a weak and noisy signal for
+    /// a wide input such as UniT's 1024 features; the readout gives it a direct one that says
+    /// what of the condition shows in the video.
+    #[serde(default)]
+    pub readout_dim: usize,
 }
 
 fn four() -> usize {
@@ -105,6 +113,8 @@ pub struct Dit {
     pub position_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
+    /// The frame condition embedding → its latent change ([`DitConfig::readout_dim`]).
+    pub readout: Option<Linear>,
     pub context_embed: Option<Mlp>,
     pub blocks: Vec<DitBlock>,
     pub norm_out: LayerNorm,
@@ -174,6 +184,8 @@ impl DitConfig {
             time_embed: Mlp::new(TIME_FEATURES, d, d, device),
             frame_embed: (self.frame_cond_dim > 0)
                 .then(|| Mlp::new(self.frame_cond_dim, d, d, device)),
+            readout: (self.frame_cond_dim > 0 && self.readout_dim > 0)
+                .then(|| LinearConfig::new(d, self.readout_dim).init(device)),
             context_embed: (self.context_dim > 0).then(|| Mlp::new(self.context_dim, d, d, device)),
             blocks: (0..self.depth).map(|_| block()).collect(),
             norm_out: norm(d, device),
@@ -300,6 +312,21 @@ impl Dit {
         self
     }
 
+    /// Each frame's condition embedding `MLP(c_t)` `[B, T, D]`, added to its time embedding.
+    fn frame_condition(&self, cond: &DitCondition) -> Option<Tensor<3>> {
+        match (&self.frame_embed, &cond.per_frame) {
+            (Some(mlp), Some(f)) => Some(mlp.silu(f.clone())),
+            _ => None,
+        }
+    }
+
+    /// The readout's prediction from each frame's condition embedding, `[B, T, readout_dim]`;
+    /// `None` without a readout or a per-frame condition.
+    pub fn readout(&self, cond: &DitCondition) -> Option<Tensor<3>> {
+        let head = self.readout.as_ref()?;
+        Some(head.forward(self.frame_condition(cond)?))
+    }
+
     /// The velocity `v(x, τ)` for latents `x [B, T, C, h, w]` with per-frame times `tau [B, T]`.
     pub fn forward(&self, x: Tensor<5>, tau: Tensor<2>, cond: &DitCondition) -> Tensor<5> {
         let cfg = &self.config;
@@ -326,8 +353,8 @@ impl Dit {
         let mut e = self
             .time_embed
             .silu(time_features(tau.reshape([b * t])).reshape([b, t, TIME_FEATURES]));
-        if let (Some(mlp), Some(f)) = (&self.frame_embed, &cond.per_frame) {
-            e = e + mlp.silu(f.clone());
+        if let Some(c) = self.frame_condition(cond) {
+            e = e + c;
         }
         let e = silu(e);
         let context = match (&self.context_embed, &cond.context) {
@@ -374,6 +401,7 @@ mod tests {
             rope_theta: 10_000.0,
             context_input: false,
             position_input: false,
+            readout_dim: 0,
         }
     }
 

@@ -170,6 +170,7 @@ mod tests {
                 rope_theta: 10_000.0,
                 context_input,
                 position_input,
+                readout_dim: 0,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -229,6 +230,7 @@ mod tests {
             rope_theta: 10_000.0,
             context_input: false,
             position_input: false,
+            readout_dim: 0,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

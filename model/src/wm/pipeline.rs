@@ -85,6 +85,10 @@ pub struct WmConfig {
     /// plain flow-matching loss. Recorded for the checkpoint's history, unused by rollouts.
     #[serde(default)]
     pub train_moving_weight: f64,
+    /// Training loss weight of the condition readout (`wm::train::readout_losses`, needs
+    /// `dit.readout_dim > 0`); 0 = none. Recorded for the checkpoint's history.
+    #[serde(default)]
+    pub train_readout_weight: f64,
 }
 
 fn one() -> f64 {
@@ -219,6 +223,15 @@ impl WorldModel {
                 "train_moving_weight must be a finite number ≥ 0, got {}",
                 config.train_moving_weight
             ));
+        }
+        if !(config.train_readout_weight.is_finite() && config.train_readout_weight >= 0.0) {
+            return bad(format!(
+                "train_readout_weight must be a finite number ≥ 0, got {}",
+                config.train_readout_weight
+            ));
+        }
+        if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
+            return bad("train_readout_weight needs a DiT with a readout (readout_dim > 0)".into());
         }
         if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
             return bad("horizon, sampler steps and max_chunks must be positive".into());

@@ -106,6 +106,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             rope_theta: 10_000.0,
             context_input: false,
             position_input: false,
+            readout_dim: 0,
         },
         height: 32,
         width: 32,
@@ -131,6 +132,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         context: Default::default(),
         train_group_context: 0.0,
         train_moving_weight: 0.0,
+        train_readout_weight: 0.0,
     }
 }
 
