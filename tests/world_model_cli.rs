@@ -326,8 +326,9 @@ fn train_world_models_and_run_the_demos() {
         ExitCode::FAILURE
     );
 
-    // The condition readout: a new model's head, as wide as a latent frame; the checkpoint
-    // serves like any other (the head is training-only); `--init` cannot add one.
+    // The condition readout: a new model's head, as wide as a latent frame's actions (or its
+    // latent); the checkpoint serves like any other (the head is training-only); `--init`
+    // cannot add one; an unknown target is refused.
     let read = p("wm_unit_readout");
     assert_eq!(
         train("unit", &read, "1", &["--readout-weight", "0.5"]),
@@ -335,12 +336,10 @@ fn train_world_models_and_run_the_demos() {
     );
     let model = WorldModel::load(Path::new(&read), &Device::flex()).unwrap();
     assert_eq!(model.config.train_readout_weight, 0.5);
-    let [c, h, w] = [
-        model.config.dit.latent_channels,
-        model.config.height / model.autoencoder.config.spatial_factor(),
-        model.config.width / model.autoencoder.config.spatial_factor(),
-    ];
-    assert_eq!(model.config.dit.readout_dim, c * h * w);
+    assert_eq!(
+        model.config.dit.readout_dim,
+        model.autoencoder.temporal_factor() * wmunit_data::UNIFIED_DIM
+    );
     assert!(model.dit().readout.is_some());
     assert_eq!(
         fine_tune_with(
@@ -349,6 +348,11 @@ fn train_world_models_and_run_the_demos() {
             None,
             &["--readout-weight", "1"]
         ),
+        ExitCode::FAILURE
+    );
+    let bad_target = ["--readout-weight", "1", "--readout-target", "pixels"];
+    assert_eq!(
+        train("unit", &p("wm_unit_bad_readout"), "1", &bad_target),
         ExitCode::FAILURE
     );
 

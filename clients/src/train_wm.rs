@@ -24,9 +24,8 @@ use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::pipeline::TOKENIZER_DIR;
-use wmunit_model::wm::train::{
-    ContextNoise, ema_update, flow_matching_losses_with, readout_losses,
-};
+use wmunit_model::wm::readout::{ReadoutTarget, readout_loss};
+use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
     SamplerConfig, UnitFeatures, WmConfig, WorldModel,
@@ -137,11 +136,15 @@ pub struct WmArgs {
     #[arg(long)]
     moving_weight: Option<f64>,
     /// Condition readout: a linear head on each generated frame's condition embedding learns
-    /// to predict the frame's latent change from the context, with weight λ in the loss (0 =
-    /// none). A new model with λ > 0 gets the head (training only; rollouts never read it);
-    /// with `--init`, λ may change only on a checkpoint that has one.
+    /// to predict `--readout-target` for that frame, with weight λ in the loss (0 = none). A new
+    /// model with λ > 0 gets the head (training only; rollouts never read it); with `--init`,
+    /// λ may change only on a checkpoint that has one.
     #[arg(long)]
     readout_weight: Option<f64>,
+    /// What the readout predicts: `actions` (the frame's own normalised actions) or
+    /// `latent-change` (its latent's change from the context). A new model's choice.
+    #[arg(long, default_value = "actions")]
+    readout_target: String,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -555,6 +558,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         bail!("--batch, --steps and --horizon must be positive");
     }
     let cond = CondMode::parse(&args.cond).context("--cond")?;
+    let readout_target = ReadoutTarget::parse(&args.readout_target).context("--readout-target")?;
     // What the batch sequence depends on: a resume with others is refused before anything loads.
     let settings = Settings::new()
         .with("seed", args.seed)?
@@ -654,7 +658,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     position_input: args.position_input.unwrap_or(false),
                     readout_dim: if args.readout_weight.unwrap_or(0.0) > 0.0 {
                         let f = autoencoder.config.spatial_factor();
-                        autoencoder.config.latent_channels * (h as usize / f) * (w as usize / f)
+                        let latent = [
+                            autoencoder.config.latent_channels,
+                            h as usize / f,
+                            w as usize / f,
+                        ];
+                        readout_target.width(latent, autoencoder.temporal_factor())
                     } else {
                         0
                     },
@@ -684,6 +693,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 train_group_context: 0.0,
                 train_moving_weight: 0.0,
                 train_readout_weight: 0.0,
+                train_readout_target: readout_target,
             }
         }
     };
@@ -1034,8 +1044,10 @@ impl Task<Dit> for WmTask<'_> {
             device,
         )?;
         let readout = if config.train_readout_weight > 0.0 {
-            readout_losses(model, latents.clone(), &cond_in)?
-                .map(|r| r.mean() * config.train_readout_weight)
+            let targets = config
+                .train_readout_target
+                .targets(&latents, &chunks, device);
+            readout_loss(model, &cond_in, targets, &keep)?.map(|r| r * config.train_readout_weight)
         } else {
             None
         };

@@ -12,6 +12,7 @@ pub mod error;
 pub mod flow;
 pub mod frames;
 pub mod pipeline;
+pub mod readout;
 pub mod rollout;
 pub mod sampler;
 pub mod tiny;

@@ -28,6 +28,7 @@ use super::dit::{Dit, DitCondition, DitConfig};
 use super::dit_cpu;
 use super::error::WmError;
 use super::flow::TimeSampling;
+use super::readout::ReadoutTarget;
 use super::rollout::ContextSource;
 use super::sampler::SamplerConfig;
 use crate::unit::{Presence, TokenizerInput, UnitTokenizer};
@@ -85,10 +86,13 @@ pub struct WmConfig {
     /// plain flow-matching loss. Recorded for the checkpoint's history, unused by rollouts.
     #[serde(default)]
     pub train_moving_weight: f64,
-    /// Training loss weight of the condition readout (`wm::train::readout_losses`, needs
+    /// Training loss weight of the condition readout (`wm::readout`, needs
     /// `dit.readout_dim > 0`); 0 = none. Recorded for the checkpoint's history.
     #[serde(default)]
     pub train_readout_weight: f64,
+    /// What the readout predicts (its width is `dit.readout_dim`).
+    #[serde(default)]
+    pub train_readout_target: ReadoutTarget,
 }
 
 fn one() -> f64 {

@@ -8,7 +8,6 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 
 use super::dit::{Dit, DitCondition};
-use super::error::WmError;
 use super::flow::{interpolate, target_velocity};
 use super::rollout::frame_times_from;
 
@@ -93,31 +92,6 @@ pub fn flow_matching_losses_with(
             (num / w.mean_dim(1)).reshape([b])
         }
     }
-}
-
-/// The condition readout's error per sample, `[B]`: each generated frame's condition embedding,
-/// through the DiT's readout head, against that frame's change from the clean context latent,
-/// `‖R(MLP(c_k)) − (X_k − X_0)‖²` averaged over the generated frames and latent elements.
-/// `None` for a DiT without a readout or a condition without per-frame vectors.
-pub fn readout_losses(
-    dit: &Dit,
-    latents: Tensor<5>,
-    cond: &DitCondition,
-) -> Result<Option<Tensor<1>>, WmError> {
-    let Some(predicted) = dit.readout(cond) else {
-        return Ok(None);
-    };
-    let [b, t, c, h, w] = latents.dims();
-    let [pb, pt, width] = predicted.dims();
-    if (pb, pt, width) != (b, t, c * h * w) {
-        return Err(WmError::Internal(format!(
-            "readout predicts [{pb}, {pt}, {width}] for latents [{b}, {t}, {c}·{h}·{w}]"
-        )));
-    }
-    let x0 = latents.clone().narrow(1, 0, 1);
-    let change = (latents.narrow(1, 1, t - 1) - x0).reshape([b, t - 1, width]);
-    let err = (predicted.narrow(1, 1, t - 1) - change).square();
-    Ok(Some(err.reshape([b as i32, -1]).mean_dim(1).reshape([b])))
 }
 
 /// `1 + λ·m` per generated latent position, `[B, L, 1, h, w]`: `m = |X_k − X_0|` (channel mean)
@@ -266,64 +240,6 @@ mod tests {
             (weighted[0] - plain[0]).abs() > 1e-6,
             "{weighted:?} {plain:?}"
         );
-    }
-
-    /// The readout loss is the mean squared error of the head's prediction against each
-    /// generated frame's change from the context, and its gradient reaches the condition MLP
-    /// (the point of it); a DiT without a readout has none.
-    #[test]
-    fn readout_loss_scores_the_latent_change_and_trains_the_condition_mlp() {
-        let device = Device::flex().autodiff();
-        let mut config = crate::wm::tiny::tiny_config(CondMode::Raw).dit;
-        assert!(config.init(&device).readout.is_none());
-        let latents = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
-        let cond = DitCondition {
-            context: None,
-            per_frame: Some(Tensor::random(
-                [2, 3, config.frame_cond_dim],
-                Distribution::Normal(0.0, 1.0),
-                &device,
-            )),
-        };
-        let none = readout_losses(&config.init(&device), latents.clone(), &cond).unwrap();
-        assert!(none.is_none());
-        config.readout_dim = 4 * 4 * 4;
-        let dit = config.init(&device);
-        let loss = readout_losses(&dit, latents.clone(), &cond)
-            .unwrap()
-            .unwrap();
-        assert_eq!(loss.dims(), [2]);
-        // By hand: frames 1 and 2 of each sample against their change from frame 0.
-        let predicted: Vec<f32> = dit
-            .readout(&cond)
-            .unwrap()
-            .into_data()
-            .try_into_vec()
-            .unwrap();
-        let x: Vec<f32> = latents.clone().into_data().try_into_vec().unwrap();
-        let w = 64;
-        for s in 0..2 {
-            let mut sum = 0.0f64;
-            for k in 1..3 {
-                for i in 0..w {
-                    let change = x[(s * 3 + k) * w + i] - x[s * 3 * w + i];
-                    sum += f64::from(predicted[(s * 3 + k) * w + i] - change).powi(2);
-                }
-            }
-            let got = f64::from(loss.clone().into_data().try_into_vec::<f32>().unwrap()[s]);
-            assert!(
-                (got - sum / (2 * w) as f64).abs() < 1e-4,
-                "sample {s}: {got}"
-            );
-        }
-        let grads = loss.mean().backward();
-        let mlp = dit.frame_embed.as_ref().unwrap();
-        let g = mlp.fc1.weight.grad(&grads).unwrap();
-        assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
-        // A head that does not fit the latents is an error, not a silent broadcast.
-        config.readout_dim = 10;
-        let err = readout_losses(&config.init(&device), latents, &cond).unwrap_err();
-        assert!(err.to_string().contains("readout predicts"), "{err}");
     }
 
     struct Zero;

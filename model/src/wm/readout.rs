@@ -1,0 +1,187 @@
+//! The condition readout: a training-only linear head on each generated frame's condition
+//! embedding `MLP(c_t)` (the vector added to the frame's time embedding), trained beside the
+//! flow loss to predict something the condition determines.
+//!
+//! The flow loss reaches the condition MLP only through every block's modulation, a weak and
+//! noisy signal for a wide input such as UniT's features, and the `unit` model learns to follow
+//! its actions at a quarter of `raw`'s loss gap although a linear probe reads the chunk's end
+//! pose from those features at R² ≈ 0.9 (docs/RESULTS.md). The readout gives the MLP a direct
+//! signal to keep the frame's motion explicit in the embedding the DiT reads. Rollouts never
+//! use the head.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use wmunit_data::UNIFIED_DIM;
+
+use super::condition::ChunkBatch;
+use super::dit::{Dit, DitCondition};
+use super::error::WmError;
+
+/// What the readout predicts for generated latent frame `j` (covering frames
+/// `(j−1)g … jg−1` of the chunk).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReadoutTarget {
+    /// The frame's own `g` actions (normalised, unified layout): what UniT's action decoder
+    /// reconstructs from the same features, per frame as `raw` receives them.
+    #[default]
+    Actions,
+    /// The latent frame's change from the clean context latent, `X_j − X_0`.
+    LatentChange,
+}
+
+impl ReadoutTarget {
+    pub fn parse(name: &str) -> Result<ReadoutTarget, WmError> {
+        match name {
+            "actions" => Ok(ReadoutTarget::Actions),
+            "latent-change" => Ok(ReadoutTarget::LatentChange),
+            _ => Err(WmError::invalid(
+                "readout target",
+                format!("actions or latent-change, got `{name}`"),
+            )),
+        }
+    }
+
+    /// The head's width for latents of `channels × height × width` and `g` frames per latent
+    /// frame.
+    pub fn width(self, latent: [usize; 3], g: usize) -> usize {
+        match self {
+            ReadoutTarget::Actions => g * UNIFIED_DIM,
+            ReadoutTarget::LatentChange => latent.iter().product(),
+        }
+    }
+
+    /// The targets `[B, L, width]` of a batch's `L` generated latent frames.
+    pub fn targets(self, latents: &Tensor<5>, chunks: &ChunkBatch, device: &Device) -> Tensor<3> {
+        match self {
+            ReadoutTarget::Actions => {
+                let (b, h, g) = (chunks.len(), chunks.horizon, chunks.frames_per_latent);
+                let values = chunks.actions.clone();
+                Tensor::from_data(TensorData::new(values, [b, h / g, g * UNIFIED_DIM]), device)
+            }
+            ReadoutTarget::LatentChange => {
+                let [b, t, c, h, w] = latents.dims();
+                let x0 = latents.clone().narrow(1, 0, 1);
+                (latents.clone().narrow(1, 1, t - 1) - x0).reshape([b, t - 1, c * h * w])
+            }
+        }
+    }
+}
+
+/// The readout's squared error per sample against `targets [B, L, R]` for the `L` generated
+/// frames (the context frame, which has no condition, is left out), averaged over frames and
+/// elements, then over the samples whose condition was kept (`keep`: a dropped condition says
+/// nothing to predict from). `None` for a DiT without a readout or a condition without
+/// per-frame vectors.
+pub fn readout_loss(
+    dit: &Dit,
+    cond: &DitCondition,
+    targets: Tensor<3>,
+    keep: &[bool],
+) -> Result<Option<Tensor<1>>, WmError> {
+    let Some(predicted) = dit.readout(cond) else {
+        return Ok(None);
+    };
+    let [b, l, r] = targets.dims();
+    let [pb, pt, pr] = predicted.dims();
+    if (pb, pt, pr) != (b, l + 1, r) || keep.len() != b {
+        return Err(WmError::Internal(format!(
+            "readout predicts [{pb}, {pt}, {pr}] for targets [{b}, 1 + {l}, {r}] and {} keep flags",
+            keep.len()
+        )));
+    }
+    let kept = keep.iter().filter(|&&k| k).count();
+    let device = targets.device();
+    let err = (predicted.narrow(1, 1, l) - targets).square();
+    let per_sample = err.reshape([b as i32, -1]).mean_dim(1).reshape([b]);
+    let weights: Vec<f32> = keep
+        .iter()
+        .map(|&k| if k { 1.0 / kept.max(1) as f32 } else { 0.0 })
+        .collect();
+    let weights = Tensor::<1>::from_data(TensorData::new(weights, [b]), &device);
+    Ok(Some((per_sample * weights).sum()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wm::CondMode;
+    use burn::tensor::Distribution;
+
+    /// The loss is the mean squared error of the head's prediction over the kept samples'
+    /// generated frames, and its gradient reaches the condition MLP (the point of it); a DiT
+    /// without a readout has none.
+    #[test]
+    fn readout_loss_scores_the_kept_frames_and_trains_the_condition_mlp() {
+        let device = Device::flex().autodiff();
+        let mut config = crate::wm::tiny::tiny_config(CondMode::Raw).dit;
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::random(
+                [3, 3, config.frame_cond_dim],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )),
+        };
+        let targets = Tensor::<3>::random([3, 2, 8], Distribution::Normal(0.0, 1.0), &device);
+        let keep = [true, false, true];
+        let none = readout_loss(&config.init(&device), &cond, targets.clone(), &keep).unwrap();
+        assert!(none.is_none());
+        config.readout_dim = 8;
+        let dit = config.init(&device);
+        let loss = readout_loss(&dit, &cond, targets.clone(), &keep)
+            .unwrap()
+            .unwrap();
+        let predicted: Vec<f32> = dit.readout(&cond).unwrap().into_data().to_vec().unwrap();
+        let y: Vec<f32> = targets.clone().into_data().to_vec().unwrap();
+        let mut want = 0.0f64;
+        for s in [0, 2] {
+            for k in 0..2 {
+                for i in 0..8 {
+                    let e = predicted[(s * 3 + k + 1) * 8 + i] - y[(s * 2 + k) * 8 + i];
+                    want += f64::from(e).powi(2) / 16.0 / 2.0;
+                }
+            }
+        }
+        let got = f64::from(loss.clone().into_scalar::<f32>());
+        assert!((got - want).abs() < 1e-4, "{got} against {want}");
+        let grads = loss.backward();
+        let mlp = dit.frame_embed.as_ref().unwrap();
+        let g = mlp.fc1.weight.grad(&grads).unwrap();
+        assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
+        // A head that does not fit the targets is an error, not a silent broadcast.
+        config.readout_dim = 10;
+        let err = readout_loss(&config.init(&device), &cond, targets, &keep).unwrap_err();
+        assert!(err.to_string().contains("readout predicts"), "{err}");
+    }
+
+    /// Generated latent frame j's action target is the chunk's actions (j−1)g … jg−1; its
+    /// latent-change target is X_j − X_0.
+    #[test]
+    fn targets_are_each_frames_own_actions_or_latent_change() {
+        let device = Device::flex();
+        let (h, g) = (8, 4);
+        let mut chunks = ChunkBatch::new(h, g);
+        let actions: Vec<f32> = (0..h * UNIFIED_DIM).map(|i| i as f32).collect();
+        chunks.push(&actions, &[0.0; UNIFIED_DIM], 0);
+        let latents = Tensor::<5>::random([1, 3, 2, 2, 2], Distribution::Normal(0.0, 1.0), &device);
+        let a = ReadoutTarget::Actions.targets(&latents, &chunks, &device);
+        assert_eq!(a.dims(), [1, 2, ReadoutTarget::Actions.width([2, 2, 2], g)]);
+        let a: Vec<f32> = a.into_data().to_vec().unwrap();
+        assert_eq!(
+            a[g * UNIFIED_DIM],
+            (g * UNIFIED_DIM) as f32,
+            "frame 2 starts at action g"
+        );
+        let c = ReadoutTarget::LatentChange.targets(&latents, &chunks, &device);
+        assert_eq!(c.dims(), [1, 2, 8]);
+        let c: Vec<f32> = c.into_data().to_vec().unwrap();
+        let x: Vec<f32> = latents.into_data().to_vec().unwrap();
+        assert!((c[8 + 3] - (x[16 + 3] - x[3])).abs() < 1e-6);
+        assert_eq!(
+            ReadoutTarget::parse("latent-change").unwrap(),
+            ReadoutTarget::LatentChange
+        );
+        assert!(ReadoutTarget::parse("pixels").is_err());
+    }
+}
