@@ -132,8 +132,13 @@ mod tests {
         let loss = readout_loss(&dit, &cond, targets.clone(), &keep)
             .unwrap()
             .unwrap();
-        let predicted: Vec<f32> = dit.readout(&cond).unwrap().into_data().to_vec().unwrap();
-        let y: Vec<f32> = targets.clone().into_data().to_vec().unwrap();
+        let predicted: Vec<f32> = dit
+            .readout(&cond)
+            .unwrap()
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let y: Vec<f32> = targets.clone().into_data().try_into_vec().unwrap();
         let mut want = 0.0f64;
         for s in [0, 2] {
             for k in 0..2 {
@@ -167,7 +172,7 @@ mod tests {
         let latents = Tensor::<5>::random([1, 3, 2, 2, 2], Distribution::Normal(0.0, 1.0), &device);
         let a = ReadoutTarget::Actions.targets(&latents, &chunks, &device);
         assert_eq!(a.dims(), [1, 2, ReadoutTarget::Actions.width([2, 2, 2], g)]);
-        let a: Vec<f32> = a.into_data().to_vec().unwrap();
+        let a: Vec<f32> = a.into_data().try_into_vec().unwrap();
         assert_eq!(
             a[g * UNIFIED_DIM],
             (g * UNIFIED_DIM) as f32,
@@ -175,8 +180,8 @@ mod tests {
         );
         let c = ReadoutTarget::LatentChange.targets(&latents, &chunks, &device);
         assert_eq!(c.dims(), [1, 2, 8]);
-        let c: Vec<f32> = c.into_data().to_vec().unwrap();
-        let x: Vec<f32> = latents.into_data().to_vec().unwrap();
+        let c: Vec<f32> = c.into_data().try_into_vec().unwrap();
+        let x: Vec<f32> = latents.into_data().try_into_vec().unwrap();
         assert!((c[8 + 3] - (x[16 + 3] - x[3])).abs() < 1e-6);
         assert_eq!(
             ReadoutTarget::parse("latent-change").unwrap(),
