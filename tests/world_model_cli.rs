@@ -350,6 +350,42 @@ fn train_world_models_and_run_the_demos() {
         ),
         ExitCode::FAILURE
     );
+    // A bottleneck between the per-frame condition and its MLP, read by the readout; kept by
+    // `--init`, which cannot change it.
+    let narrow = p("wm_unit_bottleneck");
+    let bottleneck = [
+        "--readout-weight",
+        "0.5",
+        "--cond-bottleneck",
+        "6",
+        "--unit-per-frame",
+        "true",
+    ];
+    assert_eq!(train("unit", &narrow, "1", &bottleneck), ExitCode::SUCCESS);
+    let model = WorldModel::load(Path::new(&narrow), &Device::flex()).unwrap();
+    assert_eq!(model.config.dit.cond_bottleneck, 6);
+    let dit = model.dit();
+    assert_eq!(
+        dit.bottleneck.as_ref().unwrap().weight.dims(),
+        [model.config.dit.frame_cond_dim, 6]
+    );
+    assert_eq!(
+        dit.readout.as_ref().unwrap().weight.dims(),
+        [6, model.config.dit.readout_dim]
+    );
+    assert_eq!(
+        fine_tune_with(&narrow, &p("wm_unit_bottleneck_kept"), None, &[]),
+        ExitCode::SUCCESS
+    );
+    assert_eq!(
+        fine_tune_with(
+            &narrow,
+            &p("wm_unit_bottleneck_changed"),
+            None,
+            &["--cond-bottleneck", "4"]
+        ),
+        ExitCode::FAILURE
+    );
     let bad_target = ["--readout-weight", "1", "--readout-target", "pixels"];
     assert_eq!(
         train("unit", &p("wm_unit_bad_readout"), "1", &bad_target),

@@ -33,7 +33,7 @@ use wmunit_model::wm::{
 use wmunit_video::Frame;
 
 use crate::latent_store::{EpisodeLatents, LatentStore};
-use wmunit_model::distributed::{Collective, rows_of, select};
+use wmunit_model::distributed::{Collective, all_reduce_mean, rows_of, select};
 use wmunit_train::{
     Evaluation, Gradients, Progress, RunState, Schedule, Settings, Task, TrainLoop, resume_files,
     write_atomic,
@@ -145,6 +145,13 @@ pub struct WmArgs {
     /// `latent-change` (its latent's change from the context). A new model's choice.
     #[arg(long, default_value = "actions")]
     readout_target: String,
+    /// Condition bottleneck: each generated frame's condition passes through a linear map to
+    /// this many values before the condition MLP, and the readout reads them (0 = none). A new
+    /// model's choice; with the readout it makes the DiT see the condition only through the
+    /// directions that predict the frame's actions. With `--init`, left out or equal to the
+    /// checkpoint's.
+    #[arg(long)]
+    cond_bottleneck: Option<usize>,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -355,8 +362,8 @@ fn load_sources(
                 first
             }
         };
-        let f = autoencoder.config.spatial_factor();
-        let row = autoencoder.config.latent_channels * (h as usize / f) * (w as usize / f);
+        let (c, lh, lw) = autoencoder.config.latent_shape(h as usize, w as usize);
+        let row = c * lh * lw;
         let started = Instant::now();
         let cache_file = match cache {
             Some((dir, ae)) => {
@@ -657,16 +664,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     context_input: args.context_input,
                     position_input: args.position_input.unwrap_or(false),
                     readout_dim: if args.readout_weight.unwrap_or(0.0) > 0.0 {
-                        let f = autoencoder.config.spatial_factor();
-                        let latent = [
-                            autoencoder.config.latent_channels,
-                            h as usize / f,
-                            w as usize / f,
-                        ];
+                        let latent = autoencoder.config.latent_shape(h as usize, w as usize);
                         readout_target.width(latent, autoencoder.temporal_factor())
                     } else {
                         0
                     },
+                    cond_bottleneck: args.cond_bottleneck.unwrap_or(0),
                 },
                 height: h as usize,
                 width: w as usize,
@@ -716,6 +719,17 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         } else {
             ContextSource::Frame
         };
+    }
+    if let Some(k) = args
+        .cond_bottleneck
+        .filter(|&k| k != config.dit.cond_bottleneck)
+    {
+        // Only `--init` can disagree: a new model took the flag above.
+        bail!(
+            "--cond-bottleneck {k} differs from --init {}'s {}: a bottleneck is a new model's choice",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            config.dit.cond_bottleneck
+        );
     }
     if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
         bail!(
@@ -887,14 +901,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         args.eval_episodes,
         args.eval_chunks * config.horizon,
     )?;
-    let latent_shape = {
-        let f = autoencoder.config.spatial_factor();
-        (
-            autoencoder.config.latent_channels,
-            config.height / f,
-            config.width / f,
-        )
-    };
+    let latent_shape = autoencoder.config.latent_shape(config.height, config.width);
     let mut task = WmTask {
         args: &args,
         config,
@@ -906,6 +913,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         tokenizer_norms: tokenizer_norms.clone(),
         ema,
         latent_shape,
+        logged_readout: (0.0, 0),
         plain: plain.clone(),
         device,
         collective: &*collective,
@@ -943,6 +951,9 @@ struct WmTask<'a> {
     ema: Dit,
     /// `(C, h, w)` of one latent frame.
     latent_shape: (usize, usize, usize),
+    /// The readout's unweighted loss summed over this rank's samples since the last progress
+    /// line, and their count.
+    logged_readout: (f64, usize),
     plain: Device,
     /// The training device (autodiff).
     device: Device,
@@ -988,8 +999,13 @@ impl Task<Dit> for WmTask<'_> {
             let grouped =
                 config.train_group_context > 0.0 && rng.chance(config.train_group_context);
             s.chunk_latents(e, t, hz, g, grouped, &mut latents)?;
-            let (actions, _) = ep.actions(&s.norm, t, hz)?;
-            chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
+            let (actions, mask) = ep.actions(&s.norm, t, hz)?;
+            chunks.push_masked(
+                &actions,
+                &mask,
+                &ep.state(&s.norm, t)?,
+                s.norm.embodiment_id,
+            );
         }
         let n = chunks.len();
         if n == 0 {
@@ -1044,13 +1060,18 @@ impl Task<Dit> for WmTask<'_> {
             device,
         )?;
         let readout = if config.train_readout_weight > 0.0 {
-            let targets = config
+            let (targets, weights) = config
                 .train_readout_target
                 .targets(&latents, &chunks, device);
-            readout_loss(model, &cond_in, targets, &keep)?.map(|r| r * config.train_readout_weight)
+            readout_loss(model, &cond_in, targets, weights, &keep)?
         } else {
             None
         };
+        if let Some(r) = &readout {
+            self.logged_readout.0 += f64::from(r.clone().into_scalar::<f32>()) * rows.len() as f64;
+            self.logged_readout.1 += rows.len();
+        }
+        let readout = readout.map(|r| r * config.train_readout_weight);
         let flow = flow_matching_losses_with(
             model,
             latents,
@@ -1080,8 +1101,16 @@ impl Task<Dit> for WmTask<'_> {
     }
 
     fn progress(&mut self, p: &Progress) -> anyhow::Result<String> {
+        // The readout's own mean squared error (before its weight), over the global batch.
+        let readout = if self.config.train_readout_weight > 0.0 {
+            let (sum, n) = std::mem::take(&mut self.logged_readout);
+            let mean = all_reduce_mean(sum / n.max(1) as f64, n, p.collective)?;
+            format!("  (readout {mean:.4})")
+        } else {
+            String::new()
+        };
         Ok(format!(
-            "loss {:.4}  lr {:.2e}  {:.2} steps/s ({:.1} samples/s)",
+            "loss {:.4}{readout}  lr {:.2e}  {:.2} steps/s ({:.1} samples/s)",
             p.loss,
             p.lr,
             p.rate,

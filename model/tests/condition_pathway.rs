@@ -183,6 +183,7 @@ impl Toy {
             context_input: false,
             position_input: false,
             readout_dim: 0,
+            cond_bottleneck: 0,
         }
     }
 

@@ -40,6 +40,7 @@ fn config() -> DitConfig {
         context_input: true,
         position_input: false,
         readout_dim: 0,
+        cond_bottleneck: 0,
     }
 }
 

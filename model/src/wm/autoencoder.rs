@@ -79,6 +79,13 @@ impl AutoencoderConfig {
         self.patch << self.channels.len()
     }
 
+    /// `(C, h, w)` of the latent of a `height × width` frame (sides multiples of the spatial
+    /// factor; [`Autoencoder::check_frame_size`] says so for user input).
+    pub fn latent_shape(&self, height: usize, width: usize) -> (usize, usize, usize) {
+        let f = self.spatial_factor();
+        (self.latent_channels, height / f, width / f)
+    }
+
     /// Channels of the first level (the input convolution's output).
     fn first_width(&self) -> usize {
         self.channels.first().copied().or(self.width).unwrap_or(0)

@@ -106,25 +106,18 @@ impl CondMode {
                 // Latent frame 0 (the clean conditioning frame) gets no action; latent frame j
                 // gets the actions of the frames it codes, a_{(j−1)g} … a_{jg−1}.
                 let lat = h / g;
-                let width = (g + 1) * u;
-                let mut v = Vec::with_capacity(b * (lat + 1) * width);
+                let mut v = Vec::with_capacity(b * (lat + 1) * g * u);
                 for row in 0..b {
-                    let state = &chunks.state[row * u..(row + 1) * u];
-                    for j in 0..=lat {
-                        if j == 0 {
-                            v.extend(std::iter::repeat_n(0.0, g * u));
-                        } else {
-                            let from = (row * h + (j - 1) * g) * u;
-                            let a = &chunks.actions[from..from + g * u];
-                            v.extend(a.iter().map(|x| x * mask(row)));
-                        }
-                        v.extend(state.iter().map(|x| x * mask(row)));
-                    }
+                    v.extend(std::iter::repeat_n(0.0, g * u));
+                    let from = row * h * u;
+                    let a = &chunks.actions[from..from + h * u];
+                    v.extend(a.iter().map(|x| x * mask(row)));
                 }
-                let per_frame = Tensor::from_data(TensorData::new(v, [b, lat + 1, width]), device);
+                let actions = Tensor::from_data(TensorData::new(v, [b, lat + 1, g * u]), device);
+                let state = frame_states(chunks, keep, lat + 1, device);
                 Ok(DitCondition {
                     context: None,
-                    per_frame: Some(per_frame),
+                    per_frame: Some(Tensor::cat(vec![actions, state], 2)),
                 })
             }
             _ => {
@@ -135,9 +128,9 @@ impl CondMode {
                 let raw = raw_features(tok, chunks)?;
                 let [_, q, d] = raw.dims();
                 let scaled = features.standardise(raw)?;
-                let keep: Vec<f32> = (0..b).map(mask).collect();
-                let keep = Tensor::<3>::from_data(TensorData::new(keep, [b, 1, 1]), &tdev);
-                let context = Tensor::from_data((scaled * keep).into_data(), device);
+                let kept: Vec<f32> = (0..b).map(mask).collect();
+                let kept = Tensor::<3>::from_data(TensorData::new(kept, [b, 1, 1]), &tdev);
+                let context = Tensor::from_data((scaled * kept).into_data(), device);
                 // Latent frame 0 (the clean conditioning frame) gets nothing, as in `raw`.
                 let per_frame = features.adaln.then(|| {
                     let flat = context.clone().reshape([b, 1, q * d]);
@@ -160,15 +153,7 @@ impl CondMode {
                         return embedding;
                     }
                     // Every frame, the context frame too (as in `raw`), gets the chunk's state.
-                    let state: Vec<f32> = (0..b)
-                        .flat_map(|row| {
-                            let s = &chunks.state[row * u..(row + 1) * u];
-                            let m = mask(row);
-                            (0..=frames).flat_map(move |_| s.iter().map(move |x| x * m))
-                        })
-                        .collect();
-                    let state =
-                        Tensor::<3>::from_data(TensorData::new(state, [b, frames + 1, u]), device);
+                    let state = frame_states(chunks, keep, frames + 1, device);
                     Tensor::cat(vec![embedding, state], 2)
                 });
                 Ok(DitCondition {
@@ -178,6 +163,22 @@ impl CondMode {
             }
         }
     }
+}
+
+/// Each chunk's state repeated for its `frames` latent frames, `[B, frames, UNIFIED_DIM]`, zero
+/// where the condition is dropped (`keep[i] = false`).
+fn frame_states(chunks: &ChunkBatch, keep: &[bool], frames: usize, device: &Device) -> Tensor<3> {
+    let u = UNIFIED_DIM;
+    let v: Vec<f32> = keep
+        .iter()
+        .enumerate()
+        .flat_map(|(row, &k)| {
+            let s = &chunks.state[row * u..(row + 1) * u];
+            let m = if k { 1.0 } else { 0.0 };
+            (0..frames).flat_map(move |_| s.iter().map(move |x| x * m))
+        })
+        .collect();
+    Tensor::from_data(TensorData::new(v, [chunks.len(), frames, u]), device)
 }
 
 /// UniT's `before_quant` features `[B, Q, D]` of a batch of chunks. The tokenizer reads windows
@@ -311,6 +312,9 @@ pub struct ChunkBatch {
     /// `[B, UNIFIED_DIM]`
     pub state: Vec<f32>,
     pub embodiment_ids: Vec<u32>,
+    /// `[B, horizon, UNIFIED_DIM]`, true on the embodiment's own (unpadded) dimensions; empty
+    /// when the chunks were pushed without it (rollouts, which never need it).
+    pub action_mask: Vec<bool>,
     pub horizon: usize,
     /// The autoencoder's frames per latent frame (divides `horizon`).
     pub frames_per_latent: usize,
@@ -343,6 +347,27 @@ impl ChunkBatch {
         self.embodiment_ids.push(embodiment_id);
     }
 
+    /// [`ChunkBatch::push`] with the chunk's action mask `[horizon, UNIFIED_DIM]` (what the
+    /// data layer's padding returns). Push every chunk of a batch this way or none.
+    pub fn push_masked(
+        &mut self,
+        actions: &[f32],
+        mask: &[bool],
+        state: &[f32],
+        embodiment_id: u32,
+    ) {
+        debug_assert_eq!(mask.len(), actions.len());
+        debug_assert_eq!(self.action_mask.len(), self.actions.len());
+        self.push(actions, state, embodiment_id);
+        self.action_mask.extend_from_slice(mask);
+    }
+
+    /// The action mask, when every chunk was pushed with one.
+    pub fn action_mask(&self) -> Option<&[bool]> {
+        (!self.is_empty() && self.action_mask.len() == self.actions.len())
+            .then_some(self.action_mask.as_slice())
+    }
+
     /// The chunks at `rows`, in that order (a data-parallel rank's share of a batch).
     pub fn select(&self, rows: &[usize]) -> ChunkBatch {
         let per = self.horizon * UNIFIED_DIM;
@@ -350,6 +375,10 @@ impl ChunkBatch {
             actions: crate::distributed::select(&self.actions, per, rows),
             state: crate::distributed::select(&self.state, UNIFIED_DIM, rows),
             embodiment_ids: crate::distributed::select(&self.embodiment_ids, 1, rows),
+            action_mask: match self.action_mask() {
+                Some(m) => crate::distributed::select(m, per, rows),
+                None => Vec::new(),
+            },
             horizon: self.horizon,
             frames_per_latent: self.frames_per_latent,
         }
@@ -362,6 +391,50 @@ mod tests {
     use crate::unit::UnitTokenizer;
     use crate::wm::tiny::tiny_unit_config;
     use wmunit_data::rng::Rng;
+
+    /// `raw`: latent frame 0 gets no actions, frame j the actions of the frames it codes,
+    /// (j−1)g … jg−1; every frame gets the state after them; a dropped row gets zeros.
+    #[test]
+    fn raw_frames_get_their_own_actions_and_the_state() {
+        let device = Device::flex();
+        let (horizon, g, u) = (8, 4, UNIFIED_DIM);
+        let mut chunks = ChunkBatch::new(horizon, g);
+        for row in 0..2 {
+            let a: Vec<f32> = (0..horizon * u)
+                .map(|i| (row * 10_000 + i) as f32)
+                .collect();
+            let s: Vec<f32> = (0..u).map(|i| -((row * 1000 + i) as f32)).collect();
+            chunks.push(&a, &s, 0);
+        }
+        let c = CondMode::Raw
+            .condition(
+                None,
+                &UnitFeatures::default(),
+                &chunks,
+                &[true, false],
+                &device,
+            )
+            .unwrap();
+        let width = (g + 1) * u;
+        let f = c.per_frame.unwrap();
+        assert_eq!(f.dims(), [2, 3, width]);
+        let v: Vec<f32> = f.into_data().try_into_vec_as().unwrap();
+        for j in 0..3 {
+            let frame = &v[j * width..(j + 1) * width];
+            let want: Vec<f32> = (0..g * u)
+                .map(|i| {
+                    if j == 0 {
+                        0.0
+                    } else {
+                        ((j - 1) * g * u + i) as f32
+                    }
+                })
+                .chain(chunks.state[..u].iter().copied())
+                .collect();
+            assert_eq!(frame, want.as_slice(), "frame {j}");
+        }
+        assert!(v[3 * width..].iter().all(|&x| x == 0.0), "a dropped row");
+    }
 
     /// With `per_frame` generated latent frame j reads the features in block j − 1 only; shared,
     /// every generated frame reads them whole; the context frame reads nothing either way.

@@ -57,6 +57,13 @@ pub struct DitConfig {
     /// what of the condition shows in the video.
     #[serde(default)]
     pub readout_dim: usize,
+    /// Width of the condition bottleneck (0 = none): the per-frame condition passes through a
+    /// linear map to this many values before the condition MLP, and the readout, if any, reads
+    /// them instead of the embedding. Trained with the readout, the DiT then sees a wide input
+    /// such as UniT's 1024 features only through the few directions that predict the frame's
+    /// actions, as `raw` sees its actions. The kernel folds the map into the MLP's first layer.
+    #[serde(default)]
+    pub cond_bottleneck: usize,
 }
 
 fn four() -> usize {
@@ -112,8 +119,11 @@ pub struct Dit {
     /// Absolute token positions → every token ([`DitConfig::position_input`]).
     pub position_in: Option<Linear>,
     pub time_embed: Mlp,
+    /// The per-frame condition → the bottleneck ([`DitConfig::cond_bottleneck`]).
+    pub bottleneck: Option<Linear>,
     pub frame_embed: Option<Mlp>,
-    /// The frame condition embedding → its latent change ([`DitConfig::readout_dim`]).
+    /// The bottleneck, or without one the frame condition embedding → the readout target
+    /// ([`DitConfig::readout_dim`]).
     pub readout: Option<Linear>,
     pub context_embed: Option<Mlp>,
     pub blocks: Vec<DitBlock>,
@@ -155,7 +165,22 @@ impl DitConfig {
                 self.hidden, self.heads
             ));
         }
+        if self.cond_bottleneck > 0 && self.frame_cond_dim == 0 {
+            return Err(format!(
+                "a condition bottleneck of {} needs a per-frame condition (frame_cond_dim 0)",
+                self.cond_bottleneck
+            ));
+        }
         Ok(())
+    }
+
+    /// The condition MLP's input width: the bottleneck's, or the per-frame condition's.
+    fn frame_embed_input(&self) -> usize {
+        if self.cond_bottleneck > 0 {
+            self.cond_bottleneck
+        } else {
+            self.frame_cond_dim
+        }
     }
 
     pub fn patch_dim(&self) -> usize {
@@ -182,10 +207,18 @@ impl DitConfig {
                 .position_input
                 .then(|| zero_linear(POSITION_FEATURES, d, device)),
             time_embed: Mlp::new(TIME_FEATURES, d, d, device),
+            bottleneck: (self.frame_cond_dim > 0 && self.cond_bottleneck > 0)
+                .then(|| LinearConfig::new(self.frame_cond_dim, self.cond_bottleneck).init(device)),
             frame_embed: (self.frame_cond_dim > 0)
-                .then(|| Mlp::new(self.frame_cond_dim, d, d, device)),
-            readout: (self.frame_cond_dim > 0 && self.readout_dim > 0)
-                .then(|| LinearConfig::new(d, self.readout_dim).init(device)),
+                .then(|| Mlp::new(self.frame_embed_input(), d, d, device)),
+            readout: (self.frame_cond_dim > 0 && self.readout_dim > 0).then(|| {
+                let from = if self.cond_bottleneck > 0 {
+                    self.cond_bottleneck
+                } else {
+                    d
+                };
+                LinearConfig::new(from, self.readout_dim).init(device)
+            }),
             context_embed: (self.context_dim > 0).then(|| Mlp::new(self.context_dim, d, d, device)),
             blocks: (0..self.depth).map(|_| block()).collect(),
             norm_out: norm(d, device),
@@ -302,29 +335,48 @@ impl Dit {
     /// [`super::condition::UnitFeatures::per_frame`]) and each block starts as a copy of the
     /// shared weights, so the function is unchanged until training tells the frames apart.
     pub fn split_frame_embed(mut self, frames: usize) -> Dit {
-        if let Some(mlp) = &mut self.frame_embed {
-            let w = mlp.fc1.weight.val();
+        // The layer that reads the per-frame condition: the bottleneck, or the MLP's first.
+        let first = match (&mut self.bottleneck, &mut self.frame_embed) {
+            (Some(b), _) => Some(b),
+            (None, Some(mlp)) => Some(&mut mlp.fc1),
+            (None, None) => None,
+        };
+        if let Some(layer) = first {
+            let w = layer.weight.val();
             let device = w.device();
             let w = Tensor::<2>::from_data(w.into_data(), &device);
-            mlp.fc1.weight = Param::from_tensor(Tensor::cat(vec![w; frames], 0));
+            layer.weight = Param::from_tensor(Tensor::cat(vec![w; frames], 0));
             self.config.frame_cond_dim *= frames;
         }
         self
     }
 
-    /// Each frame's condition embedding `MLP(c_t)` `[B, T, D]`, added to its time embedding.
+    /// Each frame's condition through the bottleneck, `[B, T, cond_bottleneck]`; the condition
+    /// itself without one.
+    fn bottlenecked(&self, per_frame: &Tensor<3>) -> Tensor<3> {
+        match &self.bottleneck {
+            Some(b) => b.forward(per_frame.clone()),
+            None => per_frame.clone(),
+        }
+    }
+
+    /// Each frame's condition embedding `MLP(B·c_t)` `[B, T, D]`, added to its time embedding.
     fn frame_condition(&self, cond: &DitCondition) -> Option<Tensor<3>> {
         match (&self.frame_embed, &cond.per_frame) {
-            (Some(mlp), Some(f)) => Some(mlp.silu(f.clone())),
+            (Some(mlp), Some(f)) => Some(mlp.silu(self.bottlenecked(f))),
             _ => None,
         }
     }
 
-    /// The readout's prediction from each frame's condition embedding, `[B, T, readout_dim]`;
-    /// `None` without a readout or a per-frame condition.
+    /// The readout's prediction `[B, T, readout_dim]` from each frame's bottleneck or, without
+    /// one, its condition embedding; `None` without a readout or a per-frame condition.
     pub fn readout(&self, cond: &DitCondition) -> Option<Tensor<3>> {
         let head = self.readout.as_ref()?;
-        Some(head.forward(self.frame_condition(cond)?))
+        let from = match &self.bottleneck {
+            Some(_) => self.bottlenecked(cond.per_frame.as_ref()?),
+            None => self.frame_condition(cond)?,
+        };
+        Some(head.forward(from))
     }
 
     /// The velocity `v(x, τ)` for latents `x [B, T, C, h, w]` with per-frame times `tau [B, T]`.
@@ -402,6 +454,7 @@ mod tests {
             context_input: false,
             position_input: false,
             readout_dim: 0,
+            cond_bottleneck: 0,
         }
     }
 
@@ -456,8 +509,18 @@ mod tests {
     /// gives what the shared network gives it.
     #[test]
     fn split_frame_embed_starts_as_the_shared_network() {
+        for bottleneck in [0, 3] {
+            split_starts_as_shared(bottleneck);
+        }
+    }
+
+    fn split_starts_as_shared(bottleneck: usize) {
         let device = Device::flex();
-        let mut dit = tiny(0, 5).init(&device);
+        let mut dit = DitConfig {
+            cond_bottleneck: bottleneck,
+            ..tiny(0, 5)
+        }
+        .init(&device);
         dit.patch_out = LinearConfig::new(24, 16).init(&device);
         dit.modulation_out = LinearConfig::new(24, 48).init(&device);
         for b in &mut dit.blocks {
@@ -476,6 +539,13 @@ mod tests {
         );
         let split = dit.split_frame_embed(3);
         assert_eq!(split.config.frame_cond_dim, 15);
+        if bottleneck > 0 {
+            // The readout reads the bottleneck, which is what split.
+            assert_eq!(
+                split.bottleneck.as_ref().unwrap().weight.dims(),
+                [15, bottleneck]
+            );
+        }
         // Frame j's condition in block j.
         let zeros = f.clone().narrow(1, 0, 1).zeros_like();
         let rows: Vec<Tensor<3>> = (0..3)
@@ -494,7 +564,44 @@ mod tests {
             },
         );
         let diff = (v - shared).abs().max().into_scalar::<f32>();
-        assert!(diff < 1e-5, "{diff}");
+        assert!(diff < 1e-5, "bottleneck {bottleneck}: {diff}");
+    }
+
+    /// With a bottleneck the readout reads it (its input is the bottleneck's width), and a
+    /// bottleneck without a per-frame condition is refused.
+    #[test]
+    fn the_readout_reads_the_bottleneck() {
+        let device = Device::flex();
+        let config = DitConfig {
+            cond_bottleneck: 3,
+            readout_dim: 4,
+            ..tiny(0, 5)
+        };
+        let dit = config.init(&device);
+        assert_eq!(dit.readout.as_ref().unwrap().weight.dims(), [3, 4]);
+        assert_eq!(dit.frame_embed.as_ref().unwrap().fc1.weight.dims(), [3, 24]);
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::random(
+                [2, 3, 5],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )),
+        };
+        let b = dit.bottleneck.as_ref().unwrap();
+        let want = dit
+            .readout
+            .as_ref()
+            .unwrap()
+            .forward(b.forward(cond.per_frame.clone().unwrap()));
+        assert_eq!(dit.readout(&cond).unwrap().into_data(), want.into_data());
+        let err = DitConfig {
+            cond_bottleneck: 3,
+            ..tiny(6, 0)
+        }
+        .validate()
+        .unwrap_err();
+        assert!(err.contains("bottleneck"), "{err}");
     }
 
     /// The position input starts as a no-op (so `--init` from a checkpoint without it keeps its

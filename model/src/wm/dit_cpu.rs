@@ -35,6 +35,27 @@ fn mlp(m: &Mlp) -> Option<CpuMlp> {
     })
 }
 
+/// The condition MLP with the bottleneck `B` folded into its first layer: `W₁(B c + b) + b₁ =
+/// (W₁B) c + (W₁b + b₁)`, two linear maps being one (burn stores a weight as `[in, out]`).
+fn folded(bottleneck: &Linear, m: &Mlp) -> Option<CpuMlp> {
+    let w1 = m.fc1.weight.val();
+    let weight = bottleneck.weight.val().matmul(w1.clone());
+    let [i, o] = weight.dims();
+    let mut bias = match &bottleneck.bias {
+        Some(b) => b.val().unsqueeze_dim::<2>(0).matmul(w1).reshape([o]),
+        None => Tensor::zeros([o], &weight.device()),
+    };
+    if let Some(b1) = &m.fc1.bias {
+        bias = bias + b1.val();
+    }
+    let read = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().ok();
+    let weight = weight.into_data().try_into_vec::<f32>().ok()?;
+    Some(CpuMlp {
+        fc1: CpuLinear::new(weight, Some(read(bias)?), i, o),
+        fc2: linear(&m.fc2)?,
+    })
+}
+
 /// `Option<T>` of a part that may be absent, `None` when it is present but unreadable.
 fn optional<T, U>(part: &Option<T>, f: impl Fn(&T) -> Option<U>) -> Option<Option<U>> {
     match part {
@@ -88,7 +109,10 @@ impl Dit {
             context_in: optional(&self.context_in, linear)?,
             position_in: optional(&self.position_in, linear)?,
             time_embed: mlp(&self.time_embed)?,
-            frame_embed: optional(&self.frame_embed, mlp)?,
+            frame_embed: optional(&self.frame_embed, |m| match &self.bottleneck {
+                Some(b) => folded(b, m),
+                None => mlp(m),
+            })?,
             context_embed: optional(&self.context_embed, mlp)?,
             blocks,
             norm_out: norm(&self.norm_out)?,
@@ -152,11 +176,12 @@ mod tests {
     #[test]
     fn equals_burns_forward() {
         let device = Device::flex();
-        for (context_dim, frame_cond_dim, context_input, position_input) in [
-            (6, 0, false, false),
-            (0, 5, false, false),
-            (6, 5, false, true),
-            (0, 5, true, true),
+        for (context_dim, frame_cond_dim, context_input, position_input, cond_bottleneck) in [
+            (6, 0, false, false, 0),
+            (0, 5, false, false, 0),
+            (6, 5, false, true, 0),
+            (0, 5, true, true, 0),
+            (0, 7, false, false, 3),
         ] {
             let cfg = DitConfig {
                 latent_channels: 4,
@@ -171,6 +196,7 @@ mod tests {
                 context_input,
                 position_input,
                 readout_dim: 0,
+                cond_bottleneck,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -211,7 +237,7 @@ mod tests {
             assert!(scale > 0.1, "the output is not trivially zero: {scale}");
             assert!(
                 diff < 1e-4 * scale.max(1.0),
-                "context {context_dim}, per-frame {frame_cond_dim}: max |Δ| {diff} of {scale}"
+                "context {context_dim}, per-frame {frame_cond_dim}, bottleneck {cond_bottleneck}: max |Δ| {diff} of {scale}"
             );
         }
     }
@@ -231,6 +257,7 @@ mod tests {
             context_input: false,
             position_input: false,
             readout_dim: 0,
+            cond_bottleneck: 0,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

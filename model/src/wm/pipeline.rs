@@ -248,6 +248,15 @@ impl WorldModel {
                 config.horizon
             ));
         }
+        let latent = autoencoder.config.latent_shape(config.height, config.width);
+        let readout = config.train_readout_target.width(latent, frames_per_latent);
+        if config.dit.readout_dim > 0 && config.dit.readout_dim != readout {
+            return bad(format!(
+                "the DiT's readout predicts {} values per frame, its target `{}` has {readout}",
+                config.dit.readout_dim,
+                config.train_readout_target.name()
+            ));
+        }
         let tokenizer_dim = tokenizer.as_ref().map_or(0, |t| t.config.vq_cfg.e_dim);
         match (config.cond.uses_tokenizer(), &tokenizer) {
             (true, None) => return bad(format!("mode `{}` needs {TOKENIZER_DIR}/", config.cond)),

@@ -6,8 +6,10 @@
 //! noisy signal for a wide input such as UniT's features, and the `unit` model learns to follow
 //! its actions at a quarter of `raw`'s loss gap although a linear probe reads the chunk's end
 //! pose from those features at R² ≈ 0.9 (docs/RESULTS.md). The readout gives the MLP a direct
-//! signal to keep the frame's motion explicit in the embedding the DiT reads. Rollouts never
-//! use the head.
+//! signal to keep the frame's motion explicit in the embedding the DiT reads. With a
+//! condition bottleneck ([`super::dit::DitConfig::cond_bottleneck`]) the head reads the
+//! bottleneck instead, which then becomes the only way the condition reaches the DiT. Rollouts
+//! never use the head.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -42,41 +44,68 @@ impl ReadoutTarget {
         }
     }
 
-    /// The head's width for latents of `channels × height × width` and `g` frames per latent
-    /// frame.
-    pub fn width(self, latent: [usize; 3], g: usize) -> usize {
+    pub fn name(self) -> &'static str {
         match self {
-            ReadoutTarget::Actions => g * UNIFIED_DIM,
-            ReadoutTarget::LatentChange => latent.iter().product(),
+            ReadoutTarget::Actions => "actions",
+            ReadoutTarget::LatentChange => "latent-change",
         }
     }
 
-    /// The targets `[B, L, width]` of a batch's `L` generated latent frames.
-    pub fn targets(self, latents: &Tensor<5>, chunks: &ChunkBatch, device: &Device) -> Tensor<3> {
+    /// The head's width for latents of `(channels, height, width)` and `g` frames per latent
+    /// frame.
+    pub fn width(self, latent: (usize, usize, usize), g: usize) -> usize {
+        match self {
+            ReadoutTarget::Actions => g * UNIFIED_DIM,
+            ReadoutTarget::LatentChange => latent.0 * latent.1 * latent.2,
+        }
+    }
+
+    /// The targets `[B, L, width]` of a batch's `L` generated latent frames, with the weight
+    /// of each element: for actions 1 on the embodiment's own dimensions and 0 on the padding
+    /// (so the loss means the same for a 5- and an 8-dimensional action, and is not 96% a
+    /// lesson in predicting zeros), when the chunks carry their mask; otherwise 1 everywhere.
+    pub fn targets(
+        self,
+        latents: &Tensor<5>,
+        chunks: &ChunkBatch,
+        device: &Device,
+    ) -> (Tensor<3>, Tensor<3>) {
         match self {
             ReadoutTarget::Actions => {
                 let (b, h, g) = (chunks.len(), chunks.horizon, chunks.frames_per_latent);
+                let shape = [b, h / g, g * UNIFIED_DIM];
                 let values = chunks.actions.clone();
-                Tensor::from_data(TensorData::new(values, [b, h / g, g * UNIFIED_DIM]), device)
+                let weights = match chunks.action_mask() {
+                    Some(m) => m.iter().map(|&k| if k { 1.0 } else { 0.0 }).collect(),
+                    None => vec![1.0; values.len()],
+                };
+                (
+                    Tensor::from_data(TensorData::new(values, shape), device),
+                    Tensor::from_data(TensorData::new(weights, shape), device),
+                )
             }
             ReadoutTarget::LatentChange => {
                 let [b, t, c, h, w] = latents.dims();
                 let x0 = latents.clone().narrow(1, 0, 1);
-                (latents.clone().narrow(1, 1, t - 1) - x0).reshape([b, t - 1, c * h * w])
+                let change =
+                    (latents.clone().narrow(1, 1, t - 1) - x0).reshape([b, t - 1, c * h * w]);
+                let weights = change.ones_like();
+                (change, weights)
             }
         }
     }
 }
 
 /// The readout's squared error per sample against `targets [B, L, R]` for the `L` generated
-/// frames (the context frame, which has no condition, is left out), averaged over frames and
-/// elements, then over the samples whose condition was kept (`keep`: a dropped condition says
-/// nothing to predict from). `None` for a DiT without a readout or a condition without
-/// per-frame vectors.
+/// frames (the context frame, which has no condition, is left out), averaged over the elements
+/// of weight 1 in `weights [B, L, R]` (0 leaves an element out), then over the samples whose
+/// condition was kept (`keep`: a dropped condition says nothing to predict from). `None` for a
+/// DiT without a readout or a condition without per-frame vectors.
 pub fn readout_loss(
     dit: &Dit,
     cond: &DitCondition,
     targets: Tensor<3>,
+    weights: Tensor<3>,
     keep: &[bool],
 ) -> Result<Option<Tensor<1>>, WmError> {
     let Some(predicted) = dit.readout(cond) else {
@@ -84,22 +113,28 @@ pub fn readout_loss(
     };
     let [b, l, r] = targets.dims();
     let [pb, pt, pr] = predicted.dims();
-    if (pb, pt, pr) != (b, l + 1, r) || keep.len() != b {
+    if (pb, pt, pr) != (b, l + 1, r) || keep.len() != b || weights.dims() != [b, l, r] {
         return Err(WmError::Internal(format!(
-            "readout predicts [{pb}, {pt}, {pr}] for targets [{b}, 1 + {l}, {r}] and {} keep flags",
+            "readout predicts [{pb}, {pt}, {pr}] for targets [{b}, 1 + {l}, {r}], weights {:?} and {} keep flags",
+            weights.dims(),
             keep.len()
         )));
     }
     let kept = keep.iter().filter(|&&k| k).count();
     let device = targets.device();
-    let err = (predicted.narrow(1, 1, l) - targets).square();
-    let per_sample = err.reshape([b as i32, -1]).mean_dim(1).reshape([b]);
-    let weights: Vec<f32> = keep
+    let err = (predicted.narrow(1, 1, l) - targets).square() * weights.clone();
+    let counted = weights
+        .reshape([b as i32, -1])
+        .sum_dim(1)
+        .reshape([b])
+        .clamp_min(1.0);
+    let per_sample = err.reshape([b as i32, -1]).sum_dim(1).reshape([b]) / counted;
+    let share: Vec<f32> = keep
         .iter()
         .map(|&k| if k { 1.0 / kept.max(1) as f32 } else { 0.0 })
         .collect();
-    let weights = Tensor::<1>::from_data(TensorData::new(weights, [b]), &device);
-    Ok(Some((per_sample * weights).sum()))
+    let share = Tensor::<1>::from_data(TensorData::new(share, [b]), &device);
+    Ok(Some((per_sample * share).sum()))
 }
 
 #[cfg(test)]
@@ -124,12 +159,24 @@ mod tests {
             )),
         };
         let targets = Tensor::<3>::random([3, 2, 8], Distribution::Normal(0.0, 1.0), &device);
+        // Elements 5..8 of every frame are padding: weight 0.
+        let w: Vec<f32> = (0..3 * 2 * 8)
+            .map(|i| if i % 8 < 5 { 1.0 } else { 0.0 })
+            .collect();
+        let weights = Tensor::<3>::from_data(TensorData::new(w, [3, 2, 8]), &device);
         let keep = [true, false, true];
-        let none = readout_loss(&config.init(&device), &cond, targets.clone(), &keep).unwrap();
+        let none = readout_loss(
+            &config.init(&device),
+            &cond,
+            targets.clone(),
+            weights.clone(),
+            &keep,
+        )
+        .unwrap();
         assert!(none.is_none());
         config.readout_dim = 8;
         let dit = config.init(&device);
-        let loss = readout_loss(&dit, &cond, targets.clone(), &keep)
+        let loss = readout_loss(&dit, &cond, targets.clone(), weights.clone(), &keep)
             .unwrap()
             .unwrap();
         let predicted: Vec<f32> = dit
@@ -142,9 +189,9 @@ mod tests {
         let mut want = 0.0f64;
         for s in [0, 2] {
             for k in 0..2 {
-                for i in 0..8 {
+                for i in 0..5 {
                     let e = predicted[(s * 3 + k + 1) * 8 + i] - y[(s * 2 + k) * 8 + i];
-                    want += f64::from(e).powi(2) / 16.0 / 2.0;
+                    want += f64::from(e).powi(2) / 10.0 / 2.0;
                 }
             }
         }
@@ -156,12 +203,12 @@ mod tests {
         assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
         // A head that does not fit the targets is an error, not a silent broadcast.
         config.readout_dim = 10;
-        let err = readout_loss(&config.init(&device), &cond, targets, &keep).unwrap_err();
+        let err = readout_loss(&config.init(&device), &cond, targets, weights, &keep).unwrap_err();
         assert!(err.to_string().contains("readout predicts"), "{err}");
     }
 
-    /// Generated latent frame j's action target is the chunk's actions (j−1)g … jg−1; its
-    /// latent-change target is X_j − X_0.
+    /// Generated latent frame j's action target is the chunk's actions (j−1)g … jg−1, weighted
+    /// by the chunk's action mask when it has one; its latent-change target is X_j − X_0.
     #[test]
     fn targets_are_each_frames_own_actions_or_latent_change() {
         let device = Device::flex();
@@ -170,16 +217,27 @@ mod tests {
         let actions: Vec<f32> = (0..h * UNIFIED_DIM).map(|i| i as f32).collect();
         chunks.push(&actions, &[0.0; UNIFIED_DIM], 0);
         let latents = Tensor::<5>::random([1, 3, 2, 2, 2], Distribution::Normal(0.0, 1.0), &device);
-        let a = ReadoutTarget::Actions.targets(&latents, &chunks, &device);
-        assert_eq!(a.dims(), [1, 2, ReadoutTarget::Actions.width([2, 2, 2], g)]);
+        let (a, w) = ReadoutTarget::Actions.targets(&latents, &chunks, &device);
+        assert_eq!(a.dims(), [1, 2, ReadoutTarget::Actions.width((2, 2, 2), g)]);
         let a: Vec<f32> = a.into_data().try_into_vec().unwrap();
         assert_eq!(
             a[g * UNIFIED_DIM],
             (g * UNIFIED_DIM) as f32,
             "frame 2 starts at action g"
         );
-        let c = ReadoutTarget::LatentChange.targets(&latents, &chunks, &device);
+        let w: Vec<f32> = w.into_data().try_into_vec().unwrap();
+        assert!(w.iter().all(|&x| x == 1.0), "no mask: every element counts");
+        // With the mask of a 5-dimensional embodiment, only its dimensions count.
+        let mut masked = ChunkBatch::new(h, g);
+        let mask: Vec<bool> = (0..h * UNIFIED_DIM).map(|i| i % UNIFIED_DIM < 5).collect();
+        masked.push_masked(&actions, &mask, &[0.0; UNIFIED_DIM], 0);
+        let (_, w) = ReadoutTarget::Actions.targets(&latents, &masked, &device);
+        let w: Vec<f32> = w.into_data().try_into_vec().unwrap();
+        assert_eq!(w.iter().sum::<f32>(), (h * 5) as f32);
+        assert_eq!((w[UNIFIED_DIM + 4], w[UNIFIED_DIM + 5]), (1.0, 0.0));
+        let (c, w) = ReadoutTarget::LatentChange.targets(&latents, &chunks, &device);
         assert_eq!(c.dims(), [1, 2, 8]);
+        assert_eq!(w.sum().into_scalar::<f32>(), 16.0);
         let c: Vec<f32> = c.into_data().try_into_vec().unwrap();
         let x: Vec<f32> = latents.into_data().try_into_vec().unwrap();
         assert!((c[8 + 3] - (x[16 + 3] - x[3])).abs() < 1e-6);

@@ -470,12 +470,9 @@ impl WorldModel {
 
     /// `(C, h, w)` of one frame's latent.
     pub fn latent_shape(&self) -> (usize, usize, usize) {
-        let f = self.autoencoder.config.spatial_factor();
-        (
-            self.autoencoder.config.latent_channels,
-            self.config.height / f,
-            self.config.width / f,
-        )
+        self.autoencoder
+            .config
+            .latent_shape(self.config.height, self.config.width)
     }
 
     /// Runs rollouts to the end, batched together, calling `on_chunk(rollout, chunk, frames)` as

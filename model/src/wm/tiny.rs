@@ -107,6 +107,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             context_input: false,
             position_input: false,
             readout_dim: 0,
+            cond_bottleneck: 0,
         },
         height: 32,
         width: 32,
