@@ -205,12 +205,18 @@ fn the_shipped_tokenizer_reconstructs_held_out_actions() {
     };
     let (new, before) = (mse(0), mse(1));
     assert_eq!(new.len(), 2, "{r}");
-    // Every row has its three linear probes, each a finite R² (at most 1: these episodes give
+    // Every row has its five linear probes, each a finite R² (at most 1: these episodes give
     // far more than the 4 windows a probe needs); their arithmetic is tested in `linear_probe`.
     for t in 0..2 {
         for e in r["tokenizers"][t]["reconstruction"].as_array().unwrap() {
             assert!(e["windows"].as_u64().unwrap() >= 4, "{e}");
-            for key in ["state", "last_action", "motion"] {
+            for key in [
+                "state",
+                "last_action",
+                "motion",
+                "actions_given_state",
+                "actions_from_state",
+            ] {
                 let v = e["probe_r2"][key].as_f64();
                 assert!(v.is_some_and(|x| x.is_finite() && x <= 1.0), "{key}: {e}");
             }

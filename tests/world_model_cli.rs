@@ -326,6 +326,30 @@ fn train_world_models_and_run_the_demos() {
         ExitCode::FAILURE
     );
 
+    // Whitened features: a new model's choice (a W×W map beside the statistics), kept by
+    // `--init`, which cannot drop it; `raw` has no features to whiten.
+    let white = p("wm_unit_whiten");
+    assert_eq!(
+        train("unit", &white, "1", &["--unit-whiten", "true"]),
+        ExitCode::SUCCESS
+    );
+    let model = WorldModel::load(Path::new(&white), &Device::flex()).unwrap();
+    let u = &model.config.unit_features;
+    assert_eq!(u.whiten.len(), u.mean.len() * u.mean.len());
+    assert_eq!(
+        fine_tune_with(
+            &white,
+            &p("wm_unit_unwhiten"),
+            None,
+            &["--unit-whiten", "false"]
+        ),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        train("raw", &p("wm_raw_whiten"), "1", &["--unit-whiten", "true"]),
+        ExitCode::FAILURE
+    );
+
     // The condition readout: a new model's head, as wide as a latent frame's actions (or its
     // latent); the checkpoint serves like any other (the head is training-only); `--init`
     // cannot add one; an unknown target is refused.

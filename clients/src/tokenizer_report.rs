@@ -90,6 +90,11 @@ struct Probe {
     state: Option<f64>,
     last_action: Option<f64>,
     motion: Option<f64>,
+    /// Every action of the window from the features and the state together: what a world
+    /// model given both (`--unit-state true`) can read linearly, frame by frame.
+    actions_given_state: Option<f64>,
+    /// The same actions from the state alone: what the features add is the difference.
+    actions_from_state: Option<f64>,
 }
 
 impl Probe {
@@ -97,11 +102,19 @@ impl Probe {
     fn of(features: &[Vec<f32>], windows: &[&Window]) -> Probe {
         let a = wmunit_data::UNIFIED_DIM;
         let (mut state, mut last, mut motion) = (Vec::new(), Vec::new(), Vec::new());
-        for w in windows {
+        let (mut actions, mut with_state) = (Vec::new(), Vec::new());
+        for (w, f) in windows.iter().zip(features) {
             let h = w.actions.len() / a;
             let real: Vec<usize> = (0..a).filter(|&i| w.action_mask[i]).collect();
             let end = &w.actions[(h - 1) * a..h * a];
-            state.push(real.iter().map(|&i| w.state[i]).collect::<Vec<f32>>());
+            let s: Vec<f32> = real.iter().map(|&i| w.state[i]).collect();
+            with_state.push(f.iter().chain(&s).copied().collect::<Vec<f32>>());
+            actions.push(
+                (0..h)
+                    .flat_map(|t| real.iter().map(move |&i| w.actions[t * a + i]))
+                    .collect::<Vec<f32>>(),
+            );
+            state.push(s);
             last.push(real.iter().map(|&i| end[i]).collect::<Vec<f32>>());
             motion.push(
                 real.iter()
@@ -115,6 +128,8 @@ impl Probe {
             state: held_out_r2(features, &state, &episodes),
             last_action: held_out_r2(features, &last, &episodes),
             motion: held_out_r2(features, &motion, &episodes),
+            actions_given_state: held_out_r2(&with_state, &actions, &episodes),
+            actions_from_state: held_out_r2(&state, &actions, &episodes),
         }
     }
 }
@@ -491,18 +506,25 @@ fn print(report: &Report, sources: &[Source; 2]) {
         }
     }
     println!(
-        "  {:<40} {:>10} {:>12} {:>10}",
-        "linear probe, held-out R²", "state", "last action", "motion"
+        "  {:<40} {:>10} {:>12} {:>10} {:>22} {:>20}",
+        "linear probe, held-out R²",
+        "state",
+        "last action",
+        "motion",
+        "actions, with state",
+        "actions, state only"
     );
     let r2 = |v: Option<f64>| v.map_or("-".into(), |x| format!("{x:.3}"));
     for t in &report.tokenizers {
         for r in &t.reconstruction {
             println!(
-                "  {:<40} {:>10} {:>12} {:>10}",
+                "  {:<40} {:>10} {:>12} {:>10} {:>22} {:>20}",
                 format!("{} on {}", t.checkpoint, r.embodiment),
                 r2(r.probe_r2.state),
                 r2(r.probe_r2.last_action),
-                r2(r.probe_r2.motion)
+                r2(r.probe_r2.motion),
+                r2(r.probe_r2.actions_given_state),
+                r2(r.probe_r2.actions_from_state)
             );
         }
     }

@@ -167,6 +167,11 @@ pub struct WmArgs {
     /// model's choice; `--init` keeps the checkpoint's.
     #[arg(long, action = clap::ArgAction::Set)]
     unit_state: Option<bool>,
+    /// Modes with a tokenizer: whiten the standardised UniT features (ZCA on the training
+    /// set's correlation), so the DiT reads decorrelated inputs. A new model's choice; `--init`
+    /// keeps the checkpoint's, measured anew for another tokenizer.
+    #[arg(long, action = clap::ArgAction::Set)]
+    unit_whiten: Option<bool>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -519,6 +524,7 @@ fn feature_statistics(
     frames_per_latent: usize,
     seed: u64,
     adaln: bool,
+    whiten: bool,
 ) -> anyhow::Result<UnitFeatures> {
     let mut rng = Rng::derive(seed, "unit-feature-stats", 0);
     let mut rows: Vec<Vec<f32>> = Vec::with_capacity(FEATURE_STAT_CHUNKS);
@@ -547,7 +553,12 @@ fn feature_statistics(
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         rows.extend(v.chunks_exact(q * d).map(<[f32]>::to_vec));
     }
-    Ok(UnitFeatures::measure(&rows, adaln)?)
+    let features = UnitFeatures::measure(&rows, adaln)?;
+    Ok(if whiten {
+        features.whitened(&rows)?
+    } else {
+        features
+    })
 }
 
 /// Warm-up over 2% of the run (at most 500 steps), then a cosine decay to a tenth of the peak.
@@ -606,7 +617,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
     let (sources, (w, h)) =
         load_sources(&args.data, &autoencoder, &tokenizer_norms, cache, &plain)?;
-    let measure_features = |adaln: bool| match &tokenizer {
+    let measure_features = |adaln: bool, whiten: bool| match &tokenizer {
         Some(tok) => feature_statistics(
             tok,
             &sources,
@@ -614,6 +625,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             autoencoder.temporal_factor(),
             args.seed,
             adaln,
+            whiten,
         ),
         None => Ok(UnitFeatures::default()),
     };
@@ -627,7 +639,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 config.unit_features = UnitFeatures {
                     per_frame: config.unit_features.per_frame,
                     state: config.unit_features.state,
-                    ..measure_features(config.unit_features.adaln)?
+                    ..measure_features(
+                        config.unit_features.adaln,
+                        !config.unit_features.whiten.is_empty(),
+                    )?
                 };
                 eprintln!(
                     "{} is not the tokenizer of --init {}: its feature statistics measured anew",
@@ -641,7 +656,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             let unit_features = UnitFeatures {
                 per_frame: args.unit_per_frame.unwrap_or(false),
                 state: args.unit_state.unwrap_or(false),
-                ..measure_features(args.unit_adaln)?
+                ..measure_features(args.unit_adaln, args.unit_whiten.unwrap_or(false))?
             };
             let (context_dim, frame_cond_dim) = cond.dit_widths(
                 tokenizer.as_ref().map(UnitTokenizer::feature_shape),
@@ -773,6 +788,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 "without"
             }
         );
+    }
+    let whitened = !config.unit_features.whiten.is_empty();
+    if let Some(whiten) = args.unit_whiten
+        && whiten != whitened
+    {
+        bail!(
+            "--init {} was trained {} whitened features, --unit-whiten {whiten} cannot change that",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            if whiten { "without" } else { "with" }
+        );
+    }
+    if args.unit_whiten == Some(true) && !cond.uses_tokenizer() {
+        bail!("--unit-whiten needs a mode with a tokenizer, --cond is `{cond}`");
     }
     let u = &config.unit_features;
     if (u.per_frame || u.state) && !(cond.uses_tokenizer() && u.adaln) {

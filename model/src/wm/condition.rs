@@ -237,7 +237,20 @@ pub struct UnitFeatures {
     /// tokens need not carry the absolute pose; the DiT then gets what the decoder gets.
     #[serde(default)]
     pub state: bool,
+    /// `[Q·D, Q·D]` row-major (empty = none): a whitening map applied after the
+    /// standardisation, `z ↦ M z` with `M = V (Λ + εI)^-½ Vᵀ` from the standardised features'
+    /// correlation `V Λ Vᵀ` on the training set (ZCA; [`UnitFeatures::whitened`]). UniT's 256
+    /// values are strongly correlated, and gradient descent reads correlated inputs slowly: a
+    /// ridge probe reads every action of a window from the features and the state at held-out
+    /// R² ≈ 0.95, while a linear readout trained beside the flow loss was still at ≈ 0.66 after
+    /// 4000 steps (docs/RESULTS.md). Whitened, the inputs are decorrelated with unit variance.
+    #[serde(default)]
+    pub whiten: Vec<f32>,
 }
+
+/// The whitening's ε, relative to the mean eigenvalue of the correlation (1): directions with
+/// less than 1% of the average variance are left small instead of blown up to unit variance.
+pub const WHITEN_SHRINK: f64 = 1e-2;
 
 impl UnitFeatures {
     /// Statistics of `rows` feature sets, each `[Q·D]` (a floor on the deviation keeps a constant
@@ -270,7 +283,54 @@ impl UnitFeatures {
             adaln,
             per_frame: false,
             state: false,
+            whiten: Vec::new(),
         })
+    }
+
+    /// These statistics with the ZCA whitening of `rows` (the rows they were measured on)
+    /// added: afterwards the standardised features of `rows` have, up to the shrinkage
+    /// [`WHITEN_SHRINK`], the identity as their covariance.
+    pub fn whitened(mut self, rows: &[Vec<f32>]) -> Result<UnitFeatures, WmError> {
+        let w = self.mean.len();
+        let n = rows.len();
+        if n < 2 || self.std.len() != w || rows.iter().any(|r| r.len() != w) {
+            return Err(WmError::Internal(format!(
+                "whitening needs at least 2 rows of the {w} measured features, got {n}"
+            )));
+        }
+        let z = |r: &Vec<f32>, i: usize| f64::from((r[i] - self.mean[i]) / self.std[i]);
+        let mut c = faer::Mat::<f64>::zeros(w, w);
+        for r in rows {
+            let zr: Vec<f64> = (0..w).map(|i| z(r, i)).collect();
+            for i in 0..w {
+                for j in 0..=i {
+                    c[(i, j)] += zr[i] * zr[j] / (n - 1) as f64;
+                }
+            }
+        }
+        for i in 0..w {
+            for j in 0..i {
+                c[(j, i)] = c[(i, j)];
+            }
+        }
+        let eig = c
+            .self_adjoint_eigen(faer::Side::Lower)
+            .map_err(|e| WmError::Internal(format!("feature correlation: {e:?}")))?;
+        let (vals, vecs) = (eig.S().column_vector(), eig.U());
+        let mean = (0..w).map(|k| vals[k].max(0.0)).sum::<f64>() / w as f64;
+        let eps = WHITEN_SHRINK * mean.max(1e-12);
+        let scale: Vec<f64> = (0..w)
+            .map(|k| 1.0 / (vals[k].max(0.0) + eps).sqrt())
+            .collect();
+        let mut m = vec![0.0f32; w * w];
+        for i in 0..w {
+            for j in 0..w {
+                let v: f64 = (0..w).map(|k| vecs[(i, k)] * scale[k] * vecs[(j, k)]).sum();
+                m[i * w + j] = v as f32;
+            }
+        }
+        self.whiten = m;
+        Ok(self)
     }
 
     /// The DiT's per-frame condition width for `width = Q·D` features and `frames` generated
@@ -300,7 +360,22 @@ impl UnitFeatures {
         let device = features.device();
         let mean = Tensor::<3>::from_data(TensorData::new(self.mean.clone(), [1, q, d]), &device);
         let std = Tensor::<3>::from_data(TensorData::new(self.std.clone(), [1, q, d]), &device);
-        Ok((features - mean) / std)
+        let z = (features - mean) / std;
+        if self.whiten.is_empty() {
+            return Ok(z);
+        }
+        let w = q * d;
+        if self.whiten.len() != w * w {
+            return Err(WmError::checkpoint(format!(
+                "unit_features.whiten has {} values for {q}×{d} tokenizer features ({} expected)",
+                self.whiten.len(),
+                w * w
+            )));
+        }
+        // Row-major M: z' = z Mᵀ for row vectors.
+        let m = Tensor::<2>::from_data(TensorData::new(self.whiten.clone(), [w, w]), &device);
+        let b = z.dims()[0];
+        Ok(z.reshape([b, w]).matmul(m.transpose()).reshape([b, q, d]))
     }
 }
 
@@ -391,6 +466,73 @@ mod tests {
     use crate::unit::UnitTokenizer;
     use crate::wm::tiny::tiny_unit_config;
     use wmunit_data::rng::Rng;
+
+    /// Whitened features of the measuring rows have the identity as their covariance (up to
+    /// the shrinkage), where standardised ones keep their correlation; a whitening of the wrong
+    /// size is an error naming it.
+    #[test]
+    fn whitening_decorrelates_the_measured_features() {
+        let device = Device::flex();
+        let (n, w) = (400, 6);
+        let mut rng = Rng::new(9);
+        // Six features from two latent factors and some noise: strongly correlated.
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| {
+                let (a, b) = (rng.normal(), rng.normal());
+                (0..w)
+                    .map(|i| {
+                        let i = i as f64;
+                        ((2.0 + 0.2 * i) * a + 0.5 * i * b + 1.5 * rng.normal() + i) as f32
+                    })
+                    .collect()
+            })
+            .collect();
+        let plain = UnitFeatures::measure(&rows, true).unwrap();
+        let white = plain.clone().whitened(&rows).unwrap();
+        assert_eq!(white.whiten.len(), w * w);
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        let x = Tensor::<3>::from_data(TensorData::new(flat, [n, 2, 3]), &device);
+        let cov = |f: &UnitFeatures| -> Vec<f64> {
+            let z: Vec<f32> = f
+                .standardise(x.clone())
+                .unwrap()
+                .into_data()
+                .try_into_vec_as()
+                .unwrap();
+            let mut c = vec![0.0; w * w];
+            for r in z.chunks_exact(w) {
+                for i in 0..w {
+                    for j in 0..w {
+                        c[i * w + j] += f64::from(r[i] * r[j]) / (n - 1) as f64;
+                    }
+                }
+            }
+            c
+        };
+        let (cp, cw) = (cov(&plain), cov(&white));
+        assert!(
+            cp[1] > 0.5,
+            "standardised features stay correlated: {}",
+            cp[1]
+        );
+        for i in 0..w {
+            for j in 0..w {
+                let want = if i == j { 1.0 } else { 0.0 };
+                // The shrinkage leaves the weakest directions a little below unit variance.
+                assert!(
+                    (cw[i * w + j] - want).abs() < 0.1,
+                    "({i}, {j}): {}",
+                    cw[i * w + j]
+                );
+            }
+        }
+        let bad = UnitFeatures {
+            whiten: vec![1.0; 5],
+            ..white
+        };
+        let err = bad.standardise(x).unwrap_err();
+        assert!(err.to_string().contains("whiten"), "{err}");
+    }
 
     /// `raw`: latent frame 0 gets no actions, frame j the actions of the frames it codes,
     /// (j−1)g … jg−1; every frame gets the state after them; a dropped row gets zeros.

@@ -285,6 +285,18 @@ impl WorldModel {
                     u.std.len()
                 ));
             }
+            let w = q * d;
+            if !u.whiten.is_empty()
+                && (u.mean.is_empty()
+                    || u.whiten.len() != w * w
+                    || u.whiten.iter().any(|x| !x.is_finite()))
+            {
+                return bad(format!(
+                    "unit_features.whiten needs {} finite values ({w}×{w}) beside the statistics, has {}",
+                    w * w,
+                    u.whiten.len()
+                ));
+            }
         }
         if widths != (config.dit.context_dim, config.dit.frame_cond_dim) {
             return bad(format!(
