@@ -120,6 +120,8 @@ pub struct Stream<T: Send + 'static> {
     arrived: BTreeMap<u64, Made<T>>,
     results: Receiver<(u64, Made<T>)>,
     sender: Sender<(u64, Made<T>)>,
+    /// Jobs submitted whose results have not been received yet.
+    in_flight: usize,
     emitted: u64,
 }
 
@@ -161,6 +163,7 @@ impl<T: Send + 'static> Stream<T> {
             arrived: BTreeMap::new(),
             results,
             sender,
+            in_flight: 0,
             emitted: start,
         };
         stream.refill_after_resume()?;
@@ -208,7 +211,8 @@ impl<T: Send + 'static> Stream<T> {
         }
     }
 
-    fn submit(&self, key: u64, episode: usize, positions: Vec<usize>) {
+    fn submit(&mut self, key: u64, episode: usize, positions: Vec<usize>) {
+        self.in_flight += 1;
         let make = Arc::clone(&self.make);
         let sender = self.sender.clone();
         self.pool.spawn(move || {
@@ -251,6 +255,7 @@ impl<T: Send + 'static> Stream<T> {
                 .results
                 .recv()
                 .map_err(|_| DataError::invalid("the stream's workers stopped"))?;
+            self.in_flight -= 1;
             self.arrived.insert(k, made);
         }
     }
@@ -273,6 +278,16 @@ impl<T: Send + 'static> Stream<T> {
             }
         }
         Ok(())
+    }
+}
+
+/// Dropping a stream waits for its workers' jobs in flight (at most `prefetch` episodes) and
+/// drops their samples, so nothing the stream made outlives it on a detached worker.
+impl<T: Send + 'static> Drop for Stream<T> {
+    fn drop(&mut self) {
+        while self.in_flight > 0 && self.results.recv().is_ok() {
+            self.in_flight -= 1;
+        }
     }
 }
 
