@@ -410,6 +410,49 @@ fn train_world_models_and_run_the_demos() {
         ),
         ExitCode::FAILURE
     );
+    // The bottleneck fitted to the actions: the readout starts as the fit's orthonormal basis
+    // (one short step leaves it nearly so; a random init is far from it). It needs a bottleneck
+    // and an actions readout, on a new model.
+    let fitted = p("wm_unit_bottleneck_fit");
+    let with_fit = [&bottleneck[..], &["--bottleneck-fit", "true"]].concat();
+    assert_eq!(train("unit", &fitted, "1", &with_fit), ExitCode::SUCCESS);
+    let model = WorldModel::load(Path::new(&fitted), &Device::flex()).unwrap();
+    let head: Vec<f32> = model
+        .dit()
+        .readout
+        .as_ref()
+        .unwrap()
+        .weight
+        .val()
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    let m = model.config.dit.readout_dim;
+    for a in 0..6 {
+        for b in 0..6 {
+            let dot: f32 = (0..m).map(|c| head[a * m + c] * head[b * m + c]).sum();
+            let want = if a == b { 1.0 } else { 0.0 };
+            assert!((dot - want).abs() < 0.05, "readout rows {a}·{b} = {dot}");
+        }
+    }
+    assert_eq!(
+        train(
+            "unit",
+            &p("wm_unit_fit_alone"),
+            "1",
+            &["--bottleneck-fit", "true"]
+        ),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        fine_tune_with(
+            &narrow,
+            &p("wm_unit_fit_init"),
+            None,
+            &["--bottleneck-fit", "true"]
+        ),
+        ExitCode::FAILURE
+    );
     let bad_target = ["--readout-weight", "1", "--readout-target", "pixels"];
     assert_eq!(
         train("unit", &p("wm_unit_bad_readout"), "1", &bad_target),

@@ -3,6 +3,8 @@
 //! pose (the state, a window's last action) or only the motion (last action − state), the
 //! question behind `unit` trailing `raw` as a world-model condition.
 
+use wmunit_model::wm::ridge::Ridge;
+
 /// Ridge weight relative to the mean diagonal of `XᵀX` (scale-free, small: a probe, not a model).
 const RIDGE: f64 = 1e-3;
 
@@ -13,36 +15,13 @@ const RIDGE: f64 = 1e-3;
 /// with fewer than 2 rows on either side or a constant target.
 pub fn held_out_r2(features: &[Vec<f32>], targets: &[Vec<f32>], groups: &[usize]) -> Option<f64> {
     let n = features.len().min(targets.len()).min(groups.len());
-    let d = features[0].len() + 1; // a bias column
-    let k = targets[0].len();
-    let row = |i: usize| -> Vec<f64> {
-        let mut x: Vec<f64> = features[i].iter().map(|&v| f64::from(v)).collect();
-        x.push(1.0);
-        x
-    };
+    let k = targets.first()?.len();
     let (fit, test): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| groups[i].is_multiple_of(2));
     if fit.len() < 2 || test.len() < 2 {
         return None;
     }
-    // Normal equations (XᵀX + λI) W = XᵀY on the fitting half.
-    let mut xtx = vec![0.0f64; d * d];
-    let mut xty = vec![0.0f64; d * k];
-    for &i in &fit {
-        let x = row(i);
-        for a in 0..d {
-            for b in 0..d {
-                xtx[a * d + b] += x[a] * x[b];
-            }
-            for (c, &y) in targets[i].iter().enumerate() {
-                xty[a * k + c] += x[a] * f64::from(y);
-            }
-        }
-    }
-    let diag = (0..d).map(|a| xtx[a * d + a]).sum::<f64>() / d as f64;
-    for a in 0..d - 1 {
-        xtx[a * d + a] += RIDGE * diag.max(1e-12);
-    }
-    let w = solve(xtx, xty, d, k)?;
+    let pick = |rows: &[Vec<f32>]| fit.iter().map(|&i| rows[i].clone()).collect::<Vec<_>>();
+    let ridge = Ridge::fit(&pick(features), &pick(targets), None, RIDGE).ok()?;
     let mut mean = vec![0.0f64; k];
     for &i in &test {
         for (m, &y) in mean.iter_mut().zip(&targets[i]) {
@@ -51,55 +30,13 @@ pub fn held_out_r2(features: &[Vec<f32>], targets: &[Vec<f32>], groups: &[usize]
     }
     let (mut residual, mut total) = (0.0f64, 0.0f64);
     for &i in &test {
-        let x = row(i);
-        for c in 0..k {
-            let pred: f64 = (0..d).map(|a| x[a] * w[a * k + c]).sum();
+        for (c, pred) in ridge.predict(&features[i]).into_iter().enumerate() {
             let y = f64::from(targets[i][c]);
             residual += (y - pred).powi(2);
             total += (y - mean[c]).powi(2);
         }
     }
     (total > 1e-12).then(|| 1.0 - residual / total)
-}
-
-/// `A X = B` for symmetric positive definite `A [d, d]` and `B [d, k]` (Cholesky).
-fn solve(mut a: Vec<f64>, mut b: Vec<f64>, d: usize, k: usize) -> Option<Vec<f64>> {
-    for j in 0..d {
-        let mut s = a[j * d + j];
-        for p in 0..j {
-            s -= a[j * d + p] * a[j * d + p];
-        }
-        if s <= 0.0 || !s.is_finite() {
-            return None;
-        }
-        let l = s.sqrt();
-        a[j * d + j] = l;
-        for i in j + 1..d {
-            let mut s = a[i * d + j];
-            for p in 0..j {
-                s -= a[i * d + p] * a[j * d + p];
-            }
-            a[i * d + j] = s / l;
-        }
-    }
-    for c in 0..k {
-        // L y = b, then Lᵀ x = y.
-        for i in 0..d {
-            let mut s = b[i * k + c];
-            for p in 0..i {
-                s -= a[i * d + p] * b[p * k + c];
-            }
-            b[i * k + c] = s / a[i * d + i];
-        }
-        for i in (0..d).rev() {
-            let mut s = b[i * k + c];
-            for p in i + 1..d {
-                s -= a[p * d + i] * b[p * k + c];
-            }
-            b[i * k + c] = s / a[i * d + i];
-        }
-    }
-    Some(b)
 }
 
 #[cfg(test)]

@@ -15,7 +15,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use clap::Args;
 use serde::Serialize;
 use wmunit_data::rng::Rng;
-use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry};
+use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, UNIFIED_DIM};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
 use wmunit_model::unit::UnitTokenizer;
@@ -25,6 +25,7 @@ use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::pipeline::TOKENIZER_DIR;
 use wmunit_model::wm::readout::{ReadoutTarget, readout_loss};
+use wmunit_model::wm::ridge::{ReducedRank, Ridge};
 use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
@@ -152,6 +153,12 @@ pub struct WmArgs {
     /// checkpoint's.
     #[arg(long)]
     cond_bottleneck: Option<usize>,
+    /// With `--cond-bottleneck K` and an actions readout: a new model's bottleneck and readout
+    /// start as the rank-K ridge fit of each generated frame's actions from its condition on the
+    /// training chunks the feature statistics are measured on, instead of random weights, so
+    /// the DiT reads the actions through the bottleneck from its first step.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    bottleneck_fit: bool,
     /// Modes with a tokenizer: also add the standardised UniT features to every generated
     /// frame's AdaLN embedding, beside cross-attention (`false`: cross-attention only).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -516,36 +523,55 @@ fn load_eval_sources(
 /// Chunks drawn for the UniT feature statistics.
 const FEATURE_STAT_CHUNKS: usize = 1024;
 
-/// Mean and deviation of UniT's features over training chunks drawn like the batches.
-fn feature_statistics(
-    tok: &UnitTokenizer,
+/// Up to [`FEATURE_STAT_CHUNKS`] training chunks drawn like the batches (seeded), in batches of
+/// at most 64, with their action masks: what the feature statistics and the bottleneck fit
+/// are measured on.
+fn stat_chunks(
     sources: &[Source],
     horizon: usize,
     frames_per_latent: usize,
     seed: u64,
-    adaln: bool,
-    whiten: bool,
-) -> anyhow::Result<UnitFeatures> {
+) -> anyhow::Result<Vec<ChunkBatch>> {
     let mut rng = Rng::derive(seed, "unit-feature-stats", 0);
-    let mut rows: Vec<Vec<f32>> = Vec::with_capacity(FEATURE_STAT_CHUNKS);
-    let mut tries = 0;
-    while rows.len() < FEATURE_STAT_CHUNKS && tries < 4 * FEATURE_STAT_CHUNKS {
+    let mut out: Vec<ChunkBatch> = Vec::new();
+    let (mut drawn, mut tries) = (0, 0);
+    while drawn < FEATURE_STAT_CHUNKS && tries < 4 * FEATURE_STAT_CHUNKS {
         let mut chunks = ChunkBatch::new(horizon, frames_per_latent);
         for i in 0..64 {
             tries += 1;
-            let s = &sources[(rows.len() + i) % sources.len()];
+            let s = &sources[(drawn + i) % sources.len()];
             let ep = &s.episodes[rng.below(s.episodes.len())];
             if ep.len() <= horizon {
                 continue;
             }
             let t = rng.below(ep.len() - horizon);
-            let (actions, _) = ep.actions(&s.norm, t, horizon)?;
-            chunks.push(&actions, &ep.state(&s.norm, t)?, s.norm.embodiment_id);
+            let (actions, mask) = ep.actions(&s.norm, t, horizon)?;
+            chunks.push_masked(
+                &actions,
+                &mask,
+                &ep.state(&s.norm, t)?,
+                s.norm.embodiment_id,
+            );
         }
         if chunks.is_empty() {
             continue;
         }
-        let f = raw_features(tok, &chunks)?;
+        drawn += chunks.len();
+        out.push(chunks);
+    }
+    Ok(out)
+}
+
+/// Mean and deviation of UniT's features over the statistic chunks ([`stat_chunks`]).
+fn feature_statistics(
+    tok: &UnitTokenizer,
+    chunks: &[ChunkBatch],
+    adaln: bool,
+    whiten: bool,
+) -> anyhow::Result<UnitFeatures> {
+    let mut rows: Vec<Vec<f32>> = Vec::with_capacity(FEATURE_STAT_CHUNKS);
+    for batch in chunks {
+        let f = raw_features(tok, batch)?;
         let [_, q, d] = f.dims();
         let v = f
             .into_data()
@@ -559,6 +585,76 @@ fn feature_statistics(
     } else {
         features
     })
+}
+
+/// Ridge weight of the bottleneck fit, relative to the mean diagonal of `XᵀX`: the fit has
+/// ~4000 rows for ~1200 inputs, so a little more shrinkage than a probe's.
+const BOTTLENECK_RIDGE: f64 = 1e-2;
+
+/// The reduced-rank ridge fit of each generated frame's actions (its embodiment's own
+/// dimensions) from that frame's condition, as the DiT receives it, on the statistic chunks.
+fn bottleneck_fit(
+    cond: CondMode,
+    tokenizer: Option<&UnitTokenizer>,
+    features: &UnitFeatures,
+    chunks: &[ChunkBatch],
+    rank: usize,
+    device: &Device,
+) -> anyhow::Result<(ReducedRank, f64)> {
+    let (mut rows, mut targets, mut weights) = (Vec::new(), Vec::new(), Vec::new());
+    for batch in chunks {
+        let keep = vec![true; batch.len()];
+        let condition = cond.condition(tokenizer, features, batch, &keep, device)?;
+        let per_frame = condition
+            .per_frame
+            .context("the bottleneck fit needs a per-frame condition")?;
+        let [b, frames, width] = per_frame.dims();
+        let x = per_frame
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mask = batch
+            .action_mask()
+            .context("statistic chunks carry their action masks")?;
+        let (h, g) = (batch.horizon, batch.frames_per_latent);
+        let per = g * UNIFIED_DIM;
+        for row in 0..b {
+            // Frame j ≥ 1 codes actions (j − 1)g … jg − 1; frame 0, the context, has none.
+            for j in 1..frames {
+                rows.push(x[(row * frames + j) * width..][..width].to_vec());
+                let from = row * h * UNIFIED_DIM + (j - 1) * per;
+                targets.push(batch.actions[from..from + per].to_vec());
+                weights.push(
+                    mask[from..from + per]
+                        .iter()
+                        .map(|&m| f32::from(u8::from(m)))
+                        .collect(),
+                );
+            }
+        }
+    }
+    let fit = Ridge::fit(&rows, &targets, Some(&weights), BOTTLENECK_RIDGE)?;
+    let reduced = fit.reduced(&rows, Some(&weights), rank)?;
+    // R² of the rank-K map on the rows it was fitted on, over the weighted elements, each
+    // output against its own weighted mean.
+    let k = targets[0].len();
+    let (mut sum, mut count) = (vec![0.0f64; k], vec![0.0f64; k]);
+    for (y, w) in targets.iter().zip(&weights) {
+        for c in 0..k {
+            sum[c] += f64::from(w[c] * y[c]);
+            count[c] += f64::from(w[c]);
+        }
+    }
+    let (mut residual, mut total) = (0.0f64, 0.0f64);
+    for ((x, y), w) in rows.iter().zip(&targets).zip(&weights) {
+        for (c, p) in reduced.predict(x).into_iter().enumerate() {
+            let (v, w) = (f64::from(y[c]), f64::from(w[c]));
+            residual += w * (v - p).powi(2);
+            total += w * (v - sum[c] / count[c].max(1.0)).powi(2);
+        }
+    }
+    let r2 = 1.0 - residual / total.max(1e-12);
+    Ok((reduced, r2))
 }
 
 /// Warm-up over 2% of the run (at most 500 steps), then a cosine decay to a tenth of the peak.
@@ -587,6 +683,14 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
     let autoencoder = Autoencoder::load(&args.autoencoder, &plain)?;
+    let g = autoencoder.temporal_factor();
+    if !args.horizon.is_multiple_of(g) {
+        bail!(
+            "--horizon {} must be a multiple of the autoencoder's {g} frames per latent frame ({})",
+            args.horizon,
+            args.autoencoder.display()
+        );
+    }
     let tokenizer_dir = tokenizer_dir(&args, cond)?;
     let tokenizer = match &tokenizer_dir {
         Some(dir) => Some(UnitTokenizer::load(dir, &plain)?.0),
@@ -617,16 +721,14 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
     let (sources, (w, h)) =
         load_sources(&args.data, &autoencoder, &tokenizer_norms, cache, &plain)?;
+    // Drawn for the feature statistics and the bottleneck fit; `raw` without a fit needs none.
+    let stat = if tokenizer.is_some() || args.bottleneck_fit {
+        stat_chunks(&sources, args.horizon, g, args.seed)?
+    } else {
+        Vec::new()
+    };
     let measure_features = |adaln: bool, whiten: bool| match &tokenizer {
-        Some(tok) => feature_statistics(
-            tok,
-            &sources,
-            args.horizon,
-            autoencoder.temporal_factor(),
-            args.seed,
-            adaln,
-            whiten,
-        ),
+        Some(tok) => feature_statistics(tok, &stat, adaln, whiten),
         None => Ok(UnitFeatures::default()),
     };
     let mut config = match &args.init {
@@ -752,6 +854,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             config.train_readout_weight,
             args.init.as_deref().unwrap_or(Path::new("")).display()
         );
+    }
+    if args.bottleneck_fit {
+        if args.init.is_some() {
+            bail!("--bottleneck-fit is a new model's choice, and --init starts from a checkpoint");
+        }
+        if config.dit.cond_bottleneck == 0
+            || config.dit.readout_dim == 0
+            || config.train_readout_target != ReadoutTarget::Actions
+        {
+            bail!(
+                "--bottleneck-fit needs --cond-bottleneck K, --readout-weight > 0 and --readout-target actions"
+            );
+        }
     }
     // Only `--init` can disagree with the flag: a new model took it above.
     let adds_position = match args.position_input {
@@ -901,6 +1016,24 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             }
         );
     } else {
+        if args.bottleneck_fit {
+            let (fit, r2) = bottleneck_fit(
+                cond,
+                tokenizer.as_ref(),
+                &config.unit_features,
+                &stat,
+                config.dit.cond_bottleneck,
+                &plain,
+            )?;
+            eprintln!(
+                "condition bottleneck fitted to the actions: {} inputs → rank {} keeping {:.4} of the fitted variance, R² {r2:.3} on the {} statistic chunks",
+                fit.inputs,
+                fit.rank,
+                fit.explained,
+                stat.iter().map(ChunkBatch::len).sum::<usize>()
+            );
+            model = model.with_bottleneck_fit(&fit)?;
+        }
         ema = ema_update(ema, &model.valid(), 0.0);
     }
     // What every rank must agree on.

@@ -17,6 +17,8 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use super::error::WmError;
+use super::ridge::ReducedRank;
 use crate::nn::{Attention, Rope, gelu, silu};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -349,6 +351,50 @@ impl Dit {
             self.config.frame_cond_dim *= frames;
         }
         self
+    }
+
+    /// The same network with its condition bottleneck and readout set to a fitted rank-K map
+    /// ([`super::ridge::Ridge::reduced`] of the readout's targets from the per-frame
+    /// condition): the bottleneck becomes `x·A + a`, the readout `Bᵀ` without bias, so the
+    /// readout predicts the fit's values from the first step and the condition MLP reads the
+    /// fit's K-value code of them.
+    pub fn with_bottleneck_fit(mut self, fit: &ReducedRank) -> Result<Dit, WmError> {
+        let cfg = &self.config;
+        let expected = (cfg.frame_cond_dim, cfg.cond_bottleneck, cfg.readout_dim);
+        let (Some(bottleneck), Some(readout)) = (&mut self.bottleneck, &mut self.readout) else {
+            return Err(WmError::invalid(
+                "bottleneck fit",
+                "a DiT with a condition bottleneck and a readout",
+            ));
+        };
+        if (fit.inputs, fit.rank, fit.outputs) != expected {
+            return Err(WmError::invalid(
+                "bottleneck fit",
+                format!(
+                    "a map of {} inputs through rank {} to {} outputs, got {} → {} → {}",
+                    expected.0, expected.1, expected.2, fit.inputs, fit.rank, fit.outputs
+                ),
+            ));
+        }
+        let (d, k, m) = (fit.inputs, fit.rank, fit.outputs);
+        let device = bottleneck.weight.val().device();
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        bottleneck.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(f32s(&fit.map[..d * k]), [d, k]),
+            &device,
+        ));
+        let bias = Tensor::from_data(TensorData::new(f32s(&fit.map[d * k..]), [k]), &device);
+        bottleneck.bias = Some(Param::from_tensor(bias));
+        let transposed: Vec<f64> = (0..k)
+            .flat_map(|j| (0..m).map(move |c| (j, c)))
+            .map(|(j, c)| fit.basis[c * k + j])
+            .collect();
+        readout.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(f32s(&transposed), [k, m]),
+            &device,
+        ));
+        readout.bias = Some(Param::from_tensor(Tensor::zeros([m], &device)));
+        Ok(self)
     }
 
     /// Each frame's condition through the bottleneck, `[B, T, cond_bottleneck]`; the condition

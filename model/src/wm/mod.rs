@@ -13,6 +13,7 @@ pub mod flow;
 pub mod frames;
 pub mod pipeline;
 pub mod readout;
+pub mod ridge;
 pub mod rollout;
 pub mod sampler;
 pub mod tiny;

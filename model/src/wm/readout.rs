@@ -247,4 +247,67 @@ mod tests {
         );
         assert!(ReadoutTarget::parse("pixels").is_err());
     }
+
+    /// A bottleneck set to a reduced-rank fit makes the readout predict the fit's values, and
+    /// a fit of the wrong shape, or a DiT without a bottleneck, is an error naming it.
+    #[test]
+    fn a_fitted_bottleneck_makes_the_readout_predict_the_fit() {
+        use crate::wm::ridge::Ridge;
+        use wmunit_data::rng::Rng;
+
+        let device = Device::flex();
+        let mut config = crate::wm::tiny::tiny_config(CondMode::Raw).dit;
+        config.readout_dim = 6;
+        config.cond_bottleneck = 2;
+        let d = config.frame_cond_dim;
+        let mut rng = Rng::new(3);
+        let rows: Vec<Vec<f32>> = (0..200)
+            .map(|_| (0..d).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let targets: Vec<Vec<f32>> = rows
+            .iter()
+            .map(|x| {
+                let (s, t) = (x[0] + x[1], x[2] - 1.0);
+                vec![s, t, s - t, 2.0 * s, 0.0, -t]
+            })
+            .collect();
+        let fit = Ridge::fit(&rows, &targets, None, 1e-6).unwrap();
+        let dit = config
+            .init(&device)
+            .with_bottleneck_fit(&fit.reduced(&rows, None, 2).unwrap())
+            .unwrap();
+        let flat: Vec<f32> = rows[..5].concat();
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::from_data(TensorData::new(flat, [1, 5, d]), &device)),
+        };
+        let predicted: Vec<f32> = dit
+            .readout(&cond)
+            .unwrap()
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        for (i, (row, target)) in rows.iter().zip(&targets).take(5).enumerate() {
+            for c in 0..6 {
+                let got = f64::from(predicted[i * 6 + c]);
+                assert!(
+                    (got - f64::from(target[c])).abs() < 1e-3,
+                    "row {i}, output {c}: {got}"
+                );
+                assert!((got - fit.predict(row)[c]).abs() < 1e-3);
+            }
+        }
+        let rank_one = fit.reduced(&rows, None, 1).unwrap();
+        let err = config
+            .init(&device)
+            .with_bottleneck_fit(&rank_one)
+            .unwrap_err();
+        assert!(err.to_string().contains("bottleneck fit"), "{err}");
+        config.cond_bottleneck = 0;
+        let err = config
+            .init(&device)
+            .with_bottleneck_fit(&fit.reduced(&rows, None, 2).unwrap())
+            .unwrap_err();
+        assert!(err.to_string().contains("condition bottleneck"), "{err}");
+    }
 }
