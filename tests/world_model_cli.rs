@@ -350,6 +350,50 @@ fn train_world_models_and_run_the_demos() {
         ExitCode::FAILURE
     );
 
+    // Noise on the training condition's actions: recorded in the checkpoint and felt by the
+    // condition MLP (three steps from the same seed, since AdaLN-Zero gives the condition no
+    // gradient at the first: noised actions move its weights far more than a rerun with
+    // exact ones); a negative level is refused.
+    let fc1 = |d: &str| -> Vec<f32> {
+        let model = WorldModel::load(Path::new(d), &Device::flex()).unwrap();
+        let mlp = model.dit().frame_embed.as_ref().unwrap();
+        mlp.fc1.weight.val().into_data().try_into_vec().unwrap()
+    };
+    let (exact, again, noisy) = (
+        p("wm_raw_exact"),
+        p("wm_raw_exact_again"),
+        p("wm_raw_action_noise"),
+    );
+    assert_eq!(train("raw", &exact, "3", &[]), ExitCode::SUCCESS);
+    assert_eq!(train("raw", &again, "3", &[]), ExitCode::SUCCESS);
+    assert_eq!(
+        train("raw", &noisy, "3", &["--action-noise", "0.3"]),
+        ExitCode::SUCCESS
+    );
+    let gap = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    };
+    let (base, same, moved) = (fc1(&exact), fc1(&again), fc1(&noisy));
+    let (jitter, effect) = (gap(&base, &same), gap(&base, &moved));
+    assert!(
+        effect > 10.0 * jitter + 1e-7,
+        "the action noise moved the weights by {effect}, a rerun by {jitter}"
+    );
+    let model = WorldModel::load(Path::new(&noisy), &Device::flex()).unwrap();
+    assert_eq!(model.config.train_action_noise, 0.3);
+    assert_eq!(
+        train(
+            "raw",
+            &p("wm_raw_negative_noise"),
+            "1",
+            &["--action-noise=-1"]
+        ),
+        ExitCode::FAILURE
+    );
+
     // The condition readout: a new model's head, as wide as a latent frame's actions (or its
     // latent); the checkpoint serves like any other (the head is training-only); `--init`
     // cannot add one; an unknown target is refused.

@@ -122,6 +122,11 @@ pub struct WmArgs {
     /// what such a context looks like.
     #[arg(long)]
     group_context: Option<f64>,
+    /// Gaussian noise of this standard deviation (normalised units) on each action value the
+    /// embodiment has, in the training condition only (readout targets stay exact): how
+    /// exactly must the condition give the actions? 0 = exact.
+    #[arg(long)]
+    action_noise: Option<f64>,
     /// Give every frame's tokens the context frame's patch at the same place (channel
     /// concatenation of the context, as DIAMOND does), so the unchanged scene is a local copy.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -814,6 +819,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 train_moving_weight: 0.0,
                 train_readout_weight: 0.0,
                 train_readout_target: readout_target,
+                train_action_noise: 0.0,
             }
         }
     };
@@ -824,6 +830,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         (args.group_context, &mut config.train_group_context),
         (args.moving_weight, &mut config.train_moving_weight),
         (args.readout_weight, &mut config.train_readout_weight),
+        (args.action_noise, &mut config.train_action_noise),
     ] {
         // Ranges are checked with the whole config when the model is assembled.
         if let Some(v) = value {
@@ -1186,16 +1193,32 @@ impl Task<Dit> for WmTask<'_> {
                 noise: Tensor::<5>::from_data(TensorData::new(eps, [n, 1, c, lh, lw]), device),
             }
         });
+        // The condition's actions, noised where the recipe asks (drawn only then, so other
+        // runs keep their batches); the readout targets come from the exact ones.
+        let mut cond_chunks = chunks.clone();
+        if config.train_action_noise > 0.0 {
+            let mask = cond_chunks
+                .action_mask()
+                .context("training chunks carry their action masks")?
+                .to_vec();
+            for (a, m) in cond_chunks.actions.iter_mut().zip(mask) {
+                let e = (config.train_action_noise * rng.normal()) as f32;
+                if m {
+                    *a += e;
+                }
+            }
+        }
         // Data-parallel: this rank's share of the batch, which was drawn whole above, the same
         // on every rank.
         let collective = self.collective;
         let rows = rows_of(n, collective.world_size(), collective.rank());
-        let (chunks, keep, tau, latents, noise, context) =
+        let (chunks, cond_chunks, keep, tau, latents, noise, context) =
             if collective.world_size() == 1 || rows.is_empty() {
-                (chunks, keep, tau, latents, noise, context)
+                (chunks, cond_chunks, keep, tau, latents, noise, context)
             } else {
                 (
                     chunks.select(&rows),
+                    cond_chunks.select(&rows),
                     select(&keep, 1, &rows),
                     select(&tau, 1, &rows),
                     shard5(latents, &rows),
@@ -1216,7 +1239,7 @@ impl Task<Dit> for WmTask<'_> {
         let cond_in = config.cond.condition(
             self.tokenizer.as_ref(),
             &config.unit_features,
-            &chunks,
+            &cond_chunks,
             &keep,
             device,
         )?;

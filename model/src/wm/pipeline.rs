@@ -93,6 +93,13 @@ pub struct WmConfig {
     /// What the readout predicts (its width is `dit.readout_dim`).
     #[serde(default)]
     pub train_readout_target: ReadoutTarget,
+    /// Training: Gaussian noise of this standard deviation (normalised units) added to each
+    /// action value of the embodiment's own dimensions before the condition is made; readout
+    /// targets stay exact. An ablation of how exactly the condition must give the actions
+    /// (`raw` given them as imprecisely as UniT's features do). 0 = exact. Recorded for the
+    /// checkpoint's history.
+    #[serde(default)]
+    pub train_action_noise: f64,
 }
 
 fn one() -> f64 {
@@ -232,6 +239,12 @@ impl WorldModel {
             return bad(format!(
                 "train_readout_weight must be a finite number ≥ 0, got {}",
                 config.train_readout_weight
+            ));
+        }
+        if !(config.train_action_noise.is_finite() && config.train_action_noise >= 0.0) {
+            return bad(format!(
+                "train_action_noise must be a finite number ≥ 0, got {}",
+                config.train_action_noise
             ));
         }
         if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
