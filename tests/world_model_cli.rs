@@ -350,6 +350,56 @@ fn train_world_models_and_run_the_demos() {
         ExitCode::FAILURE
     );
 
+    // Features through AdaLN only: a new model without cross-attention (no context width, no
+    // cross-attention weights) that trains, rolls out in its periodic evaluation and reloads;
+    // `--init` cannot drop or add the cross-attention, and without AdaLN it is refused.
+    let no_cross = p("wm_unit_no_cross");
+    let adaln_only = [&["--unit-cross-attention", "false"][..], &eval[..]].concat();
+    assert_eq!(
+        train("unit", &no_cross, "2", &adaln_only),
+        ExitCode::SUCCESS
+    );
+    let model = WorldModel::load(Path::new(&no_cross), &Device::flex()).unwrap();
+    assert!(model.config.unit_features.adaln_only);
+    assert_eq!(model.config.dit.context_dim, 0);
+    assert!(model.dit().blocks.iter().all(|b| b.cross.is_none()));
+    assert!(model.dit().context_embed.is_none());
+    let evals = std::fs::read_to_string(Path::new(&no_cross).join("training_eval.jsonl")).unwrap();
+    let row: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+    assert!(row["psnr_db"].as_f64().unwrap().is_finite(), "{row}");
+    // A config that asks for neither pathway is refused at load, naming the field.
+    let broken = p("wm_unit_no_pathway");
+    copy_dir(Path::new(&no_cross), Path::new(&broken));
+    let cfg_path = Path::new(&broken).join("config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    cfg["unit_features"]["adaln"] = serde_json::Value::Bool(false);
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let err = WorldModel::load(Path::new(&broken), &Device::flex())
+        .err()
+        .expect("a model without a condition pathway loads");
+    assert!(err.to_string().contains("adaln_only"), "{err}");
+    for (from, flag) in [(&unit, "false"), (&no_cross, "true")] {
+        assert_eq!(
+            fine_tune_with(
+                from,
+                &p("wm_unit_cross_changed"),
+                None,
+                &["--unit-cross-attention", flag]
+            ),
+            ExitCode::FAILURE
+        );
+    }
+    assert_eq!(
+        train(
+            "unit",
+            &p("wm_unit_nothing"),
+            "1",
+            &["--unit-cross-attention", "false", "--unit-adaln", "false"]
+        ),
+        ExitCode::FAILURE
+    );
+
     // Noise on the training condition's actions: recorded in the checkpoint and felt by the
     // condition MLP (three steps from the same seed, since AdaLN-Zero gives the condition no
     // gradient at the first: noised actions move its weights far more than a rerun with

@@ -184,6 +184,11 @@ pub struct WmArgs {
     /// keeps the checkpoint's, measured anew for another tokenizer.
     #[arg(long, action = clap::ArgAction::Set)]
     unit_whiten: Option<bool>,
+    /// Modes with a tokenizer, with `--unit-adaln`: `false` drops the cross-attention to the
+    /// features, so they enter only through each frame's AdaLN embedding, as `raw`'s actions
+    /// do. A new model's choice; `--init` keeps the checkpoint's.
+    #[arg(long, action = clap::ArgAction::Set)]
+    unit_cross_attention: Option<bool>,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -746,6 +751,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 config.unit_features = UnitFeatures {
                     per_frame: config.unit_features.per_frame,
                     state: config.unit_features.state,
+                    adaln_only: config.unit_features.adaln_only,
                     ..measure_features(
                         config.unit_features.adaln,
                         !config.unit_features.whiten.is_empty(),
@@ -763,6 +769,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             let unit_features = UnitFeatures {
                 per_frame: args.unit_per_frame.unwrap_or(false),
                 state: args.unit_state.unwrap_or(false),
+                adaln_only: args.unit_cross_attention == Some(false),
                 ..measure_features(args.unit_adaln, args.unit_whiten.unwrap_or(false))?
             };
             let (context_dim, frame_cond_dim) = cond.dit_widths(
@@ -921,13 +928,22 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             if whiten { "without" } else { "with" }
         );
     }
+    if let Some(cross) = args.unit_cross_attention
+        && cross == config.unit_features.adaln_only
+    {
+        bail!(
+            "--init {} was trained {} cross-attention to the features, --unit-cross-attention {cross} cannot change that",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            if cross { "without" } else { "with" }
+        );
+    }
     if args.unit_whiten == Some(true) && !cond.uses_tokenizer() {
         bail!("--unit-whiten needs a mode with a tokenizer, --cond is `{cond}`");
     }
     let u = &config.unit_features;
-    if (u.per_frame || u.state) && !(cond.uses_tokenizer() && u.adaln) {
+    if (u.per_frame || u.state || u.adaln_only) && !(cond.uses_tokenizer() && u.adaln) {
         bail!(
-            "--unit-per-frame and --unit-state need a mode with a tokenizer and --unit-adaln true"
+            "--unit-per-frame, --unit-state and --unit-cross-attention false need a mode with a tokenizer and --unit-adaln true"
         );
     }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;

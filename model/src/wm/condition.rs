@@ -76,7 +76,7 @@ impl CondMode {
         match (self, tokenizer) {
             (CondMode::Raw, _) | (_, None) => (0, (frames_per_latent + 1) * UNIFIED_DIM),
             (_, Some((q, d))) => (
-                d,
+                if features.adaln_only { 0 } else { d },
                 features.frame_cond_width(q * d, horizon / frames_per_latent),
             ),
         }
@@ -157,7 +157,7 @@ impl CondMode {
                     Tensor::cat(vec![embedding, state], 2)
                 });
                 Ok(DitCondition {
-                    context: Some(context),
+                    context: (!features.adaln_only).then_some(context),
                     per_frame,
                 })
             }
@@ -246,6 +246,10 @@ pub struct UnitFeatures {
     /// 4000 steps (docs/RESULTS.md). Whitened, the inputs are decorrelated with unit variance.
     #[serde(default)]
     pub whiten: Vec<f32>,
+    /// With `adaln`: the features enter only through the AdaLN embedding, with no
+    /// cross-attention to them, so the DiT reads UniT the way `raw` reads its actions.
+    #[serde(default)]
+    pub adaln_only: bool,
 }
 
 /// The whitening's ε, relative to the mean eigenvalue of the correlation (1): directions with
@@ -284,6 +288,7 @@ impl UnitFeatures {
             per_frame: false,
             state: false,
             whiten: Vec::new(),
+            adaln_only: false,
         })
     }
 
@@ -661,5 +666,46 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// `adaln_only` drops the cross-attention context and its DiT width, and leaves the AdaLN
+    /// input as it was.
+    #[test]
+    fn adaln_only_features_have_no_context() {
+        let device = Device::flex();
+        device.seed(4);
+        let tok = UnitTokenizer::init(&tiny_unit_config(), 16, 4, &device).unwrap();
+        let (horizon, g) = (8, 4);
+        let mut chunks = ChunkBatch::new(horizon, g);
+        let mut rng = Rng::new(6);
+        let a: Vec<f32> = (0..horizon * UNIFIED_DIM)
+            .map(|_| rng.normal() as f32)
+            .collect();
+        chunks.push(&a, &[0.5; UNIFIED_DIM], 0);
+        let both = UnitFeatures {
+            adaln: true,
+            per_frame: true,
+            state: true,
+            ..UnitFeatures::default()
+        };
+        let only = UnitFeatures {
+            adaln_only: true,
+            ..both.clone()
+        };
+        let shape = Some(tok.feature_shape());
+        let (cw, fw) = CondMode::Unit.dit_widths(shape, &both, g, horizon);
+        assert_eq!(cw, tok.feature_shape().1);
+        assert_eq!(CondMode::Unit.dit_widths(shape, &only, g, horizon), (0, fw));
+        let cond = |f: &UnitFeatures| {
+            CondMode::Unit
+                .condition(Some(&tok), f, &chunks, &[true], &device)
+                .unwrap()
+        };
+        let (with, without) = (cond(&both), cond(&only));
+        assert!(with.context.is_some() && without.context.is_none());
+        let flat = |c: DitCondition| -> Vec<f32> {
+            c.per_frame.unwrap().into_data().try_into_vec_as().unwrap()
+        };
+        assert_eq!(flat(with), flat(without));
     }
 }

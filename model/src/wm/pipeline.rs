@@ -310,6 +310,13 @@ impl WorldModel {
                     u.whiten.len()
                 ));
             }
+            if u.adaln_only && !u.adaln {
+                return bad(
+                    "unit_features.adaln_only needs unit_features.adaln: without cross-attention \
+                     the features must enter through AdaLN"
+                        .to_string(),
+                );
+            }
         }
         if widths != (config.dit.context_dim, config.dit.frame_cond_dim) {
             return bad(format!(
