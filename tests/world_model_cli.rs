@@ -336,6 +336,25 @@ fn train_world_models_and_run_the_demos() {
     let model = WorldModel::load(Path::new(&white), &Device::flex()).unwrap();
     let u = &model.config.unit_features;
     assert_eq!(u.whiten.len(), u.mean.len() * u.mean.len());
+    // The map lives in its own safetensors, not in config.json; a checkpoint written with it
+    // inline (before the file) loads the same map, and one with both is refused.
+    let cfg_of = |d: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(Path::new(d).join("config.json")).unwrap())
+            .unwrap()
+    };
+    assert!(cfg_of(&white)["unit_features"].get("whiten").is_none());
+    let inline = p("wm_unit_whiten_inline");
+    copy_dir(Path::new(&white), Path::new(&inline));
+    let mut cfg = cfg_of(&inline);
+    cfg["unit_features"]["whiten"] = serde_json::json!(u.whiten);
+    std::fs::write(Path::new(&inline).join("config.json"), cfg.to_string()).unwrap();
+    let err = WorldModel::load(Path::new(&inline), &Device::flex())
+        .err()
+        .expect("a map both inline and in its file loads");
+    assert!(err.to_string().contains("keep one"), "{err}");
+    std::fs::remove_file(Path::new(&inline).join("unit_features.safetensors")).unwrap();
+    let old = WorldModel::load(Path::new(&inline), &Device::flex()).unwrap();
+    assert_eq!(old.config.unit_features.whiten, u.whiten);
     assert_eq!(
         fine_tune_with(
             &white,

@@ -3,7 +3,7 @@
 //! pose (the state, a window's last action) or only the motion (last action − state), the
 //! question behind `unit` trailing `raw` as a world-model condition.
 
-use wmunit_model::wm::ridge::Ridge;
+use wmunit_model::wm::ridge::{Ridge, r_squared};
 
 /// Ridge weight relative to the mean diagonal of `XᵀX` (scale-free, small: a probe, not a model).
 const RIDGE: f64 = 1e-3;
@@ -15,28 +15,15 @@ const RIDGE: f64 = 1e-3;
 /// with fewer than 2 rows on either side or a constant target.
 pub fn held_out_r2(features: &[Vec<f32>], targets: &[Vec<f32>], groups: &[usize]) -> Option<f64> {
     let n = features.len().min(targets.len()).min(groups.len());
-    let k = targets.first()?.len();
     let (fit, test): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| groups[i].is_multiple_of(2));
     if fit.len() < 2 || test.len() < 2 {
         return None;
     }
     let pick = |rows: &[Vec<f32>]| fit.iter().map(|&i| rows[i].clone()).collect::<Vec<_>>();
     let ridge = Ridge::fit(&pick(features), &pick(targets), None, RIDGE).ok()?;
-    let mut mean = vec![0.0f64; k];
-    for &i in &test {
-        for (m, &y) in mean.iter_mut().zip(&targets[i]) {
-            *m += f64::from(y) / test.len() as f64;
-        }
-    }
-    let (mut residual, mut total) = (0.0f64, 0.0f64);
-    for &i in &test {
-        for (c, pred) in ridge.predict(&features[i]).into_iter().enumerate() {
-            let y = f64::from(targets[i][c]);
-            residual += (y - pred).powi(2);
-            total += (y - mean[c]).powi(2);
-        }
-    }
-    (total > 1e-12).then(|| 1.0 - residual / total)
+    let predictions: Vec<Vec<f64>> = test.iter().map(|&i| ridge.predict(&features[i])).collect();
+    let truth: Vec<Vec<f32>> = test.iter().map(|&i| targets[i].clone()).collect();
+    r_squared(&predictions, &truth, None)
 }
 
 #[cfg(test)]

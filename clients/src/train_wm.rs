@@ -25,7 +25,7 @@ use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::pipeline::TOKENIZER_DIR;
 use wmunit_model::wm::readout::{ReadoutTarget, readout_loss};
-use wmunit_model::wm::ridge::{ReducedRank, Ridge};
+use wmunit_model::wm::ridge::{ReducedRank, Ridge, r_squared};
 use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
@@ -645,25 +645,9 @@ fn bottleneck_fit(
     }
     let fit = Ridge::fit(&rows, &targets, Some(&weights), BOTTLENECK_RIDGE)?;
     let reduced = fit.reduced(&rows, Some(&weights), rank)?;
-    // R² of the rank-K map on the rows it was fitted on, over the weighted elements, each
-    // output against its own weighted mean.
-    let k = targets[0].len();
-    let (mut sum, mut count) = (vec![0.0f64; k], vec![0.0f64; k]);
-    for (y, w) in targets.iter().zip(&weights) {
-        for c in 0..k {
-            sum[c] += f64::from(w[c] * y[c]);
-            count[c] += f64::from(w[c]);
-        }
-    }
-    let (mut residual, mut total) = (0.0f64, 0.0f64);
-    for ((x, y), w) in rows.iter().zip(&targets).zip(&weights) {
-        for (c, p) in reduced.predict(x).into_iter().enumerate() {
-            let (v, w) = (f64::from(y[c]), f64::from(w[c]));
-            residual += w * (v - p).powi(2);
-            total += w * (v - sum[c] / count[c].max(1.0)).powi(2);
-        }
-    }
-    let r2 = 1.0 - residual / total.max(1e-12);
+    // R² of the rank-K map on the rows it was fitted on, over the weighted elements.
+    let predictions: Vec<Vec<f64>> = rows.iter().map(|x| reduced.predict(x)).collect();
+    let r2 = r_squared(&predictions, &targets, Some(&weights)).unwrap_or(0.0);
     Ok((reduced, r2))
 }
 
@@ -1210,9 +1194,11 @@ impl Task<Dit> for WmTask<'_> {
             }
         });
         // The condition's actions, noised where the recipe asks (drawn only then, so other
-        // runs keep their batches); the readout targets come from the exact ones.
-        let mut cond_chunks = chunks.clone();
+        // runs keep their batches; `None`: the exact ones); the readout targets come from the
+        // exact ones.
+        let mut cond_chunks = None;
         if config.train_action_noise > 0.0 {
+            let cond_chunks = cond_chunks.insert(chunks.clone());
             let mask = cond_chunks
                 .action_mask()
                 .context("training chunks carry their action masks")?
@@ -1234,7 +1220,7 @@ impl Task<Dit> for WmTask<'_> {
             } else {
                 (
                     chunks.select(&rows),
-                    cond_chunks.select(&rows),
+                    cond_chunks.map(|c| c.select(&rows)),
                     select(&keep, 1, &rows),
                     select(&tau, 1, &rows),
                     shard5(latents, &rows),
@@ -1255,7 +1241,7 @@ impl Task<Dit> for WmTask<'_> {
         let cond_in = config.cond.condition(
             self.tokenizer.as_ref(),
             &config.unit_features,
-            &cond_chunks,
+            cond_chunks.as_ref().unwrap_or(&chunks),
             &keep,
             device,
         )?;

@@ -237,14 +237,17 @@ pub struct UnitFeatures {
     /// tokens need not carry the absolute pose; the DiT then gets what the decoder gets.
     #[serde(default)]
     pub state: bool,
-    /// `[Q·D, Q·D]` row-major (empty = none): a whitening map applied after the
+    /// `[Q·D, Q·D]` row-major (empty = none), kept in the checkpoint's
+    /// `unit_features.safetensors` rather than config.json (its 65 536 values for UniT's 256
+    /// features made the config 1.3 MB of numbers; checkpoints written with it inline still
+    /// load): a whitening map applied after the
     /// standardisation, `z ↦ M z` with `M = V (Λ + εI)^-½ Vᵀ` from the standardised features'
     /// correlation `V Λ Vᵀ` on the training set (ZCA; [`UnitFeatures::whitened`]). UniT's 256
     /// values are strongly correlated, and gradient descent reads correlated inputs slowly: a
     /// ridge probe reads every action of a window from the features and the state at held-out
     /// R² ≈ 0.95, while a linear readout trained beside the flow loss was still at ≈ 0.66 after
     /// 4000 steps (docs/RESULTS.md). Whitened, the inputs are decorrelated with unit variance.
-    #[serde(default)]
+    #[serde(default, skip_serializing)]
     pub whiten: Vec<f32>,
     /// With `adaln`: the features enter only through the AdaLN embedding, with no
     /// cross-attention to them, so the DiT reads UniT the way `raw` reads its actions.

@@ -10,6 +10,7 @@
 //! normalizers.json     one Normalizer per served embodiment
 //! autoencoder/         config.json + model.safetensors
 //! tokenizer/           UniT checkpoint (modes unit and action-tokenizer)
+//! unit_features.safetensors   `whiten` [W, W], the features' whitening map (whitened models)
 //! ```
 
 use std::path::Path;
@@ -38,6 +39,7 @@ pub const MODEL_FILE: &str = "model.safetensors";
 pub const NORMALIZERS_FILE: &str = "normalizers.json";
 pub const AUTOENCODER_DIR: &str = "autoencoder";
 pub const TOKENIZER_DIR: &str = "tokenizer";
+pub const UNIT_FEATURES_FILE: &str = "unit_features.safetensors";
 
 /// The checkpoint's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -384,7 +386,8 @@ impl WorldModel {
     }
 
     pub fn load(dir: &Path, device: &Device) -> Result<WorldModel, WmError> {
-        let config: WmConfig = read_json(&dir.join(CONFIG_FILE))?;
+        let mut config: WmConfig = read_json(&dir.join(CONFIG_FILE))?;
+        read_whitening(dir, &mut config.unit_features)?;
         config.dit.validate().map_err(WmError::checkpoint)?;
         let mut dit = config.dit.init(device);
         let path = dir.join(MODEL_FILE);
@@ -450,6 +453,7 @@ impl WorldModel {
             .save_into(&mut SafetensorsStore::from_file(&tmp))
             .map_err(|e| WmError::checkpoint(format!("{}: {e}", tmp.display())))?;
         std::fs::rename(&tmp, dir.join(MODEL_FILE)).map_err(io)?;
+        write_whitening(dir, &self.config.unit_features)?;
         write_atomic(&dir.join(CONFIG_FILE), to_json(&self.config)?.as_bytes())?;
         write_atomic(
             &dir.join(NORMALIZERS_FILE),
@@ -624,6 +628,63 @@ fn check_values(field: &str, v: &[f32], width: usize, embodiment: &str) -> Resul
         ));
     }
     Ok(())
+}
+
+/// Reads `dir/unit_features.safetensors`' whitening map into `features`, if the file is there.
+/// A config that also holds one inline (written before the file existed) is ambiguous.
+fn read_whitening(dir: &Path, features: &mut UnitFeatures) -> Result<(), WmError> {
+    let path = dir.join(UNIT_FEATURES_FILE);
+    if !path.is_file() {
+        return Ok(());
+    }
+    let bad = |m: String| WmError::checkpoint(format!("{}: {m}", path.display()));
+    if !features.whiten.is_empty() {
+        return Err(bad(format!(
+            "{CONFIG_FILE} also holds unit_features.whiten; keep one of the two"
+        )));
+    }
+    let bytes = std::fs::read(&path).map_err(|e| bad(e.to_string()))?;
+    let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+    let t = file
+        .tensor("whiten")
+        .map_err(|_| bad("no tensor `whiten`".to_string()))?;
+    let w = features.mean.len();
+    if t.dtype() != safetensors::Dtype::F32 || t.shape() != [w, w] {
+        return Err(bad(format!(
+            "`whiten` is {:?} {:?}, expected F32 [{w}, {w}] for the {w} features' statistics",
+            t.dtype(),
+            t.shape()
+        )));
+    }
+    features.whiten = t
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(())
+}
+
+/// Writes `features`' whitening map to `dir/unit_features.safetensors`, or removes a stale file
+/// when there is none.
+fn write_whitening(dir: &Path, features: &UnitFeatures) -> Result<(), WmError> {
+    let path = dir.join(UNIT_FEATURES_FILE);
+    let io = |e: String| WmError::checkpoint(format!("{}: {e}", path.display()));
+    if features.whiten.is_empty() {
+        return match std::fs::remove_file(&path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(io(e.to_string())),
+            _ => Ok(()),
+        };
+    }
+    let w = features.mean.len();
+    let bytes: Vec<u8> = features
+        .whiten
+        .iter()
+        .flat_map(|x| x.to_le_bytes())
+        .collect();
+    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![w, w], &bytes)
+        .map_err(|e| io(e.to_string()))?;
+    let file = safetensors::serialize([("whiten", view)], None).map_err(|e| io(e.to_string()))?;
+    write_atomic(&path, &file)
 }
 
 fn to_json<T: Serialize>(v: &T) -> Result<String, WmError> {

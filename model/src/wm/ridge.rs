@@ -211,6 +211,34 @@ impl ReducedRank {
     }
 }
 
+/// R² of `predictions` of `targets` (one row each, `k` wide) over the weighted elements (every
+/// element with `weights` `None`), each output against its own weighted mean, pooled over the
+/// outputs: `1 − Σ w (y − ŷ)² / Σ w (y − ȳ)²`. `None` for no rows or a constant target.
+pub fn r_squared(
+    predictions: &[Vec<f64>],
+    targets: &[Vec<f32>],
+    weights: Option<&[Vec<f32>]>,
+) -> Option<f64> {
+    let k = targets.first()?.len();
+    let w = |i: usize, c: usize| weights.map_or(1.0, |w| f64::from(w[i][c]));
+    let (mut sum, mut count) = (vec![0.0f64; k], vec![0.0f64; k]);
+    for (i, y) in targets.iter().enumerate() {
+        for c in 0..k {
+            sum[c] += w(i, c) * f64::from(y[c]);
+            count[c] += w(i, c);
+        }
+    }
+    let (mut residual, mut total) = (0.0f64, 0.0f64);
+    for (i, (y, p)) in targets.iter().zip(predictions).enumerate() {
+        for c in 0..k {
+            let v = f64::from(y[c]);
+            residual += w(i, c) * (v - p[c]).powi(2);
+            total += w(i, c) * (v - sum[c] / count[c].max(1e-12)).powi(2);
+        }
+    }
+    (total > 1e-12).then(|| 1.0 - residual / total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -311,5 +339,28 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("ridge rows"), "{err}");
+    }
+
+    /// R² is 1 for exact predictions, 0 for each output's own mean, and ignores elements of
+    /// weight zero.
+    #[test]
+    fn r_squared_scores_exact_mean_and_masked_predictions() {
+        let targets = vec![vec![1.0, 10.0], vec![3.0, 20.0], vec![5.0, 60.0]];
+        let exact: Vec<Vec<f64>> = targets
+            .iter()
+            .map(|r| r.iter().map(|&x| f64::from(x)).collect())
+            .collect();
+        assert!((r_squared(&exact, &targets, None).unwrap() - 1.0).abs() < 1e-12);
+        let mean = vec![vec![3.0, 30.0]; 3];
+        assert!(r_squared(&mean, &targets, None).unwrap().abs() < 1e-12);
+        // Output 1 wrong everywhere but weighted nowhere: only output 0 counts.
+        let wrong: Vec<Vec<f64>> = exact.iter().map(|r| vec![r[0], -99.0]).collect();
+        let weights = vec![vec![1.0, 0.0]; 3];
+        assert!((r_squared(&wrong, &targets, Some(&weights)).unwrap() - 1.0).abs() < 1e-12);
+        assert!(r_squared(&wrong, &targets, None).unwrap() < 0.0);
+        assert_eq!(
+            r_squared(&mean, &[vec![2.0], vec![2.0], vec![2.0]], None),
+            None
+        );
     }
 }
