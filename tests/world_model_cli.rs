@@ -409,6 +409,26 @@ fn train_world_models_and_run_the_demos() {
             ExitCode::FAILURE
         );
     }
+    // The cross-attention's zero start: a new model with cross-attention trains; a model
+    // without it, or a fine-tune, is refused.
+    let zero = ["--cross-attention-zero-init", "true"];
+    assert_eq!(
+        train("unit", &p("wm_unit_zero_cross"), "1", &zero),
+        ExitCode::SUCCESS
+    );
+    let no_cross_zero = [&adaln_only[..2], &zero[..]].concat();
+    assert_eq!(
+        train("unit", &p("wm_unit_no_cross_zero"), "1", &no_cross_zero),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        train("raw", &p("wm_raw_zero_cross"), "1", &zero),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        fine_tune_with(&unit, &p("wm_unit_zero_fine_tune"), None, &zero),
+        ExitCode::FAILURE
+    );
     assert_eq!(
         train(
             "unit",

@@ -189,6 +189,10 @@ pub struct WmArgs {
     /// do. A new model's choice; `--init` keeps the checkpoint's.
     #[arg(long, action = clap::ArgAction::Set)]
     unit_cross_attention: Option<bool>,
+    /// A new model's cross-attention starts with its output projections at zero (the blocks
+    /// start as without it, as AdaLN-Zero starts the gated branches), instead of random.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    cross_attention_zero_init: bool,
     /// Compute device: `cpu` (burn Flex) or `wgpu` (needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -651,6 +655,25 @@ fn bottleneck_fit(
     Ok((reduced, r2))
 }
 
+/// A new model's on/off choice that `--init` keeps: `--flag asked` must agree with what the
+/// checkpoint `has`.
+fn kept_by_init(
+    init: Option<&Path>,
+    flag: &str,
+    asked: Option<bool>,
+    has: bool,
+    what: &str,
+) -> anyhow::Result<()> {
+    match asked {
+        Some(asked) if asked != has => bail!(
+            "--init {} was trained {} {what}, --{flag} {asked} cannot change that",
+            init.unwrap_or(Path::new("")).display(),
+            if has { "with" } else { "without" }
+        ),
+        _ => Ok(()),
+    }
+}
+
 /// Warm-up over 2% of the run (at most 500 steps), then a cosine decay to a tenth of the peak.
 fn schedule(args: &WmArgs) -> Schedule {
     Schedule {
@@ -853,6 +876,11 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             args.init.as_deref().unwrap_or(Path::new("")).display()
         );
     }
+    if args.cross_attention_zero_init && (args.init.is_some() || config.dit.context_dim == 0) {
+        bail!(
+            "--cross-attention-zero-init is a new model's choice and needs cross-attention (a mode with a tokenizer, not --unit-cross-attention false)"
+        );
+    }
     if args.bottleneck_fit {
         if args.init.is_some() {
             bail!("--bottleneck-fit is a new model's choice, and --init starts from a checkpoint");
@@ -889,38 +917,33 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         ),
         _ => false,
     };
-    if let Some(state) = args.unit_state
-        && state != config.unit_features.state
-    {
-        bail!(
-            "--init {} was trained {} the state input, --unit-state {state} cannot change that",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            if config.unit_features.state {
-                "with"
-            } else {
-                "without"
-            }
-        );
-    }
-    let whitened = !config.unit_features.whiten.is_empty();
-    if let Some(whiten) = args.unit_whiten
-        && whiten != whitened
-    {
-        bail!(
-            "--init {} was trained {} whitened features, --unit-whiten {whiten} cannot change that",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            if whiten { "without" } else { "with" }
-        );
-    }
-    if let Some(cross) = args.unit_cross_attention
-        && cross == config.unit_features.adaln_only
-    {
-        bail!(
-            "--init {} was trained {} cross-attention to the features, --unit-cross-attention {cross} cannot change that",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            if cross { "without" } else { "with" }
-        );
-    }
+    // New models' choices that `--init` keeps: a flag given must agree with the checkpoint.
+    let u = &config.unit_features;
+    let init = args.init.as_deref();
+    kept_by_init(
+        init,
+        "unit-state",
+        args.unit_state,
+        u.state,
+        "the state input",
+    )?;
+    let whitened = !u.whiten.is_empty();
+    kept_by_init(
+        init,
+        "unit-whiten",
+        args.unit_whiten,
+        whitened,
+        "whitened features",
+    )?;
+    let cross = !u.adaln_only;
+    let what = "cross-attention to the features";
+    kept_by_init(
+        init,
+        "unit-cross-attention",
+        args.unit_cross_attention,
+        cross,
+        what,
+    )?;
     if args.unit_whiten == Some(true) && !cond.uses_tokenizer() {
         bail!("--unit-whiten needs a mode with a tokenizer, --cond is `{cond}`");
     }
@@ -1023,6 +1046,9 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             }
         );
     } else {
+        if args.cross_attention_zero_init {
+            model = model.with_zero_cross_attention()?;
+        }
         if args.bottleneck_fit {
             let (fit, r2) = bottleneck_fit(
                 cond,

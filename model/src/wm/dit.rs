@@ -353,6 +353,28 @@ impl Dit {
         self
     }
 
+    /// The same network with every block's cross-attention output projection zeroed, so the
+    /// blocks start as if there were no cross-attention, as AdaLN-Zero starts the gated
+    /// self-attention and MLP. The cross-attention is the one residual branch with no gate: at a
+    /// random start it adds a random function of the condition to every token of every block.
+    /// The projection still receives gradients, so it grows where the condition helps.
+    pub fn with_zero_cross_attention(mut self) -> Result<Dit, WmError> {
+        if self.config.context_dim == 0 {
+            return Err(WmError::invalid(
+                "cross-attention zero start",
+                "a DiT with cross-attention (context_dim > 0), this one has none",
+            ));
+        }
+        let d = self.config.hidden;
+        for block in &mut self.blocks {
+            if let Some(cross) = &mut block.cross {
+                let device = cross.out.weight.device();
+                cross.out = zero_linear(d, d, &device);
+            }
+        }
+        Ok(self)
+    }
+
     /// The same network with its condition bottleneck and readout set to a fitted rank-K map
     /// ([`super::ridge::Ridge::reduced`] of the readout's targets from the per-frame
     /// condition): the bottleneck becomes `x·A + a`, the readout `Bᵀ` without bias, so the
@@ -539,6 +561,46 @@ mod tests {
             let diff = (a - z).abs().max().into_scalar::<f32>();
             assert!(diff > 1e-4, "context {cdim} frame {fdim}: {diff}");
         }
+    }
+
+    /// Zeroed cross-attention outputs make the context irrelevant at the start, while a random
+    /// start reads it; a DiT without cross-attention is refused.
+    #[test]
+    fn a_zero_started_cross_attention_ignores_the_context_until_trained() {
+        let device = Device::flex();
+        device.seed(2);
+        let x = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let tau = Tensor::<2>::from_floats([[1.0, 0.3, 0.3], [1.0, 0.8, 0.8]], &device);
+        let mut dit = tiny(6, 5).init(&device);
+        // Open the AdaLN-Zero gates and the output layer, so the residual stream shows.
+        dit.patch_out = LinearConfig::new(24, 16).init(&device);
+        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(24, 144).init(&device);
+        }
+        let with = |dit: &Dit, scale: f32| {
+            let cond = DitCondition {
+                context: Some(Tensor::<3>::ones([2, 3, 6], &device) * scale),
+                per_frame: Some(Tensor::<3>::ones([2, 3, 5], &device)),
+            };
+            dit.forward(x.clone(), tau.clone(), &cond)
+        };
+        let gap = |a: Tensor<5>, b: Tensor<5>| (a - b).abs().max().into_scalar::<f32>();
+        assert!(
+            gap(with(&dit, 1.0), with(&dit, -1.0)) > 1e-4,
+            "a random start reads it"
+        );
+        let zeroed = dit.with_zero_cross_attention().unwrap();
+        assert_eq!(gap(with(&zeroed, 1.0), with(&zeroed, -1.0)), 0.0);
+        for b in &zeroed.blocks {
+            let w = b.cross.as_ref().unwrap().out.weight.val();
+            assert_eq!(w.abs().max().into_scalar::<f32>(), 0.0);
+        }
+        let err = tiny(0, 5)
+            .init(&device)
+            .with_zero_cross_attention()
+            .unwrap_err();
+        assert!(err.to_string().contains("cross-attention"), "{err}");
     }
 
     #[test]
