@@ -473,6 +473,25 @@ fn train_world_models_and_run_the_demos() {
     );
     let model = WorldModel::load(Path::new(&noisy), &Device::flex()).unwrap();
     assert_eq!(model.config.train_action_noise, 0.3);
+    assert!(!model.config.train_action_noise_per_window);
+    // Noise drawn once per window: recorded, felt, and not the per-value draw.
+    let windowed = p("wm_raw_window_noise");
+    let per_window = ["--action-noise", "0.3", "--action-noise-per-window", "true"];
+    assert_eq!(train("raw", &windowed, "3", &per_window), ExitCode::SUCCESS);
+    let model = WorldModel::load(Path::new(&windowed), &Device::flex()).unwrap();
+    assert!(model.config.train_action_noise_per_window);
+    let window_moved = fc1(&windowed);
+    assert!(gap(&base, &window_moved) > 10.0 * jitter + 1e-7);
+    assert!(gap(&moved, &window_moved) > 10.0 * jitter + 1e-7);
+    assert_eq!(
+        train(
+            "raw",
+            &p("wm_raw_window_no_noise"),
+            "1",
+            &["--action-noise-per-window", "true"]
+        ),
+        ExitCode::FAILURE
+    );
     assert_eq!(
         train(
             "raw",

@@ -127,6 +127,10 @@ pub struct WmArgs {
     /// exactly must the condition give the actions? 0 = exact.
     #[arg(long)]
     action_noise: Option<f64>,
+    /// With `--action-noise`: one draw per chunk and action dimension, the same for every
+    /// action of the window (an error smooth in time), instead of one per action value.
+    #[arg(long, action = clap::ArgAction::Set)]
+    action_noise_per_window: Option<bool>,
     /// Give every frame's tokens the context frame's patch at the same place (channel
     /// concatenation of the context, as DIAMOND does), so the unchanged scene is a local copy.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -834,6 +838,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 train_readout_weight: 0.0,
                 train_readout_target: readout_target,
                 train_action_noise: 0.0,
+                train_action_noise_per_window: false,
             }
         }
     };
@@ -850,6 +855,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         if let Some(v) = value {
             *field = v;
         }
+    }
+    if let Some(per_window) = args.action_noise_per_window {
+        config.train_action_noise_per_window = per_window;
+    }
+    if config.train_action_noise_per_window && config.train_action_noise == 0.0 {
+        bail!("--action-noise-per-window true needs --action-noise σ > 0");
     }
     if args.group_context.is_some() {
         config.context = if config.train_group_context > 0.0 {
@@ -1229,10 +1240,29 @@ impl Task<Dit> for WmTask<'_> {
                 .action_mask()
                 .context("training chunks carry their action masks")?
                 .to_vec();
-            for (a, m) in cond_chunks.actions.iter_mut().zip(mask) {
-                let e = (config.train_action_noise * rng.normal()) as f32;
-                if m {
-                    *a += e;
+            let sigma = config.train_action_noise;
+            if config.train_action_noise_per_window {
+                let window = cond_chunks.horizon * UNIFIED_DIM;
+                for (a, m) in cond_chunks
+                    .actions
+                    .chunks_exact_mut(window)
+                    .zip(mask.chunks_exact(window))
+                {
+                    let e: Vec<f32> = (0..UNIFIED_DIM)
+                        .map(|_| (sigma * rng.normal()) as f32)
+                        .collect();
+                    for (i, (a, &m)) in a.iter_mut().zip(m).enumerate() {
+                        if m {
+                            *a += e[i % UNIFIED_DIM];
+                        }
+                    }
+                }
+            } else {
+                for (a, m) in cond_chunks.actions.iter_mut().zip(mask) {
+                    let e = (sigma * rng.normal()) as f32;
+                    if m {
+                        *a += e;
+                    }
                 }
             }
         }

@@ -102,6 +102,11 @@ pub struct WmConfig {
     /// checkpoint's history.
     #[serde(default)]
     pub train_action_noise: f64,
+    /// With `train_action_noise`: one draw per chunk and dimension, added to every action of
+    /// the window (an error smooth in time, as a linear read of UniT's features makes), instead
+    /// of one per action value (which a latent frame's 4 actions partly average away).
+    #[serde(default)]
+    pub train_action_noise_per_window: bool,
 }
 
 fn one() -> f64 {
