@@ -1241,27 +1241,22 @@ impl Task<Dit> for WmTask<'_> {
                 .context("training chunks carry their action masks")?
                 .to_vec();
             let sigma = config.train_action_noise;
-            if config.train_action_noise_per_window {
-                let window = cond_chunks.horizon * UNIFIED_DIM;
-                for (a, m) in cond_chunks
-                    .actions
-                    .chunks_exact_mut(window)
-                    .zip(mask.chunks_exact(window))
-                {
-                    let e: Vec<f32> = (0..UNIFIED_DIM)
-                        .map(|_| (sigma * rng.normal()) as f32)
-                        .collect();
-                    for (i, (a, &m)) in a.iter_mut().zip(m).enumerate() {
-                        if m {
-                            *a += e[i % UNIFIED_DIM];
-                        }
-                    }
-                }
+            // One draw per value, or per dimension for the whole window.
+            let window = cond_chunks.horizon * UNIFIED_DIM;
+            let draws = if config.train_action_noise_per_window {
+                UNIFIED_DIM
             } else {
-                for (a, m) in cond_chunks.actions.iter_mut().zip(mask) {
-                    let e = (sigma * rng.normal()) as f32;
+                window
+            };
+            for (a, m) in cond_chunks
+                .actions
+                .chunks_exact_mut(window)
+                .zip(mask.chunks_exact(window))
+            {
+                let e: Vec<f32> = (0..draws).map(|_| (sigma * rng.normal()) as f32).collect();
+                for (i, (a, &m)) in a.iter_mut().zip(m).enumerate() {
                     if m {
-                        *a += e;
+                        *a += e[i % draws];
                     }
                 }
             }
