@@ -88,6 +88,72 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(train(&["--resume"]), ExitCode::FAILURE);
     assert_eq!(train(&["--resume", "--seed", "1"]), ExitCode::FAILURE);
 
+    // The decoder alone, from the checkpoint just trained: its encoder and latent scale stay
+    // exactly as they were (world models read those latents), its decoder learns; stopped and
+    // resumed, and refused without --init or with another grouping.
+    let dec = p("ae_dec");
+    let decoder_only = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "autoencoder",
+            "--data",
+            &data,
+            "--out",
+            &dec,
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--moving-weight",
+            "4",
+            "--save-every",
+            "1",
+            "--lr",
+            "1e-2",
+            "--decoder-only",
+            "true",
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    assert_eq!(decoder_only(&[]), ExitCode::FAILURE);
+    assert_eq!(
+        decoder_only(&["--init", &ae, "--temporal-factor", "1"]),
+        ExitCode::FAILURE
+    );
+    assert_eq!(
+        decoder_only(&["--init", &ae, "--stop-at", "1"]),
+        ExitCode::SUCCESS
+    );
+    assert_eq!(decoder_only(&["--resume"]), ExitCode::SUCCESS);
+    let (before, after) = (weights(&ae), weights(&dec));
+    assert_eq!(
+        before.iter().map(|t| &t.0).collect::<Vec<_>>(),
+        after.iter().map(|t| &t.0).collect::<Vec<_>>()
+    );
+    for ((name, a), (_, b)) in before.iter().zip(&after) {
+        if name.starts_with("encoder.") {
+            assert!(a == b, "{name} changed in a decoder-only run");
+        }
+    }
+    let decoder_changed = before
+        .iter()
+        .zip(&after)
+        .filter(|((name, a), (_, b))| name.starts_with("decoder.") && a != b)
+        .count();
+    assert!(decoder_changed > 0, "the decoder did not train");
+    let config = |d: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(Path::new(d).join("config.json")).unwrap())
+            .unwrap()
+    };
+    assert_eq!(
+        config(&dec),
+        config(&ae),
+        "the architecture or latent scale changed"
+    );
+    let state = std::fs::read_to_string(dir.path().join("ae_dec/train_state.json")).unwrap();
+    assert!(state.contains("\"decoder_only\": true"), "{state}");
+
     // Reconstruct a video of the checkpoint's size: 9 frames = 1 + 2 groups of 4.
     let ds = wmunit_data::lerobot::LeRobotDataset::open(&dir.path().join("humanoid")).unwrap();
     let frames = ds

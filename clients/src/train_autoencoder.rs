@@ -1,7 +1,8 @@
 //! `wmunit train autoencoder`: the world model's video autoencoder on the frames of LeRobot
 //! datasets. With `--temporal-factor T > 1` a batch is groups of `T` consecutive frames, plus a
 //! quarter as many lone frames (how a conditioning frame is coded); `--init` starts from another
-//! autoencoder's layers, e.g. a trained per-frame one. `--moving-weight` weighs the loss up on
+//! autoencoder's layers, e.g. a trained per-frame one, and with `--decoder-only true` trains
+//! only its decoder, the encoder and latent scale kept bit for bit. `--moving-weight` weighs the loss up on
 //! the pixels of the effector and the objects (exact masks on benchmark datasets). Every
 //! checkpoint is evaluated on held-out episodes — PSNR/SSIM, the moving-region PSNR, and on
 //! benchmark datasets where the effector and the task object are found in the reconstructions
@@ -58,8 +59,9 @@ pub struct AutoencoderArgs {
     #[arg(long, default_value_t = 8)]
     latent_channels: usize,
     /// Frames per latent frame after the first (1: every frame coded alone; 4: Cosmos-like).
-    #[arg(long, default_value_t = 1)]
-    temporal_factor: usize,
+    /// Default 1; with `--decoder-only`, the `--init` checkpoint's.
+    #[arg(long)]
+    temporal_factor: Option<usize>,
     /// Pixel cell moved onto channels before the first convolution (1: none). The spatial
     /// factor is `patch · 2^levels`.
     #[arg(long, default_value_t = 1)]
@@ -83,6 +85,11 @@ pub struct AutoencoderArgs {
     /// over the group and a copy to each frame).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// With `--init`: train only the decoder, the encoder (and its latent scale) kept exactly as
+    /// the checkpoint's, so world models trained on its latents stay valid and get the new
+    /// decoder as it is. The architecture is the checkpoint's.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    decoder_only: bool,
     /// Continue the run in `--out` from its last checkpoint (weights, AdamW's moments, step).
     #[arg(long)]
     resume: bool,
@@ -119,7 +126,7 @@ impl AutoencoderArgs {
         let config = AutoencoderConfig {
             channels,
             latent_channels: self.latent_channels,
-            temporal_factor: self.temporal_factor,
+            temporal_factor: self.temporal_factor.unwrap_or(1),
             patch: self.patch,
             mid_blocks: self.mid_blocks,
             width: self.width,
@@ -410,7 +417,14 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
         .with("seed", args.seed)?
         .with("data", &args.data)?
         .with("batch", args.batch)?
-        .with("shuffle_buffer", args.loader.shuffle_buffer)?;
+        .with("shuffle_buffer", args.loader.shuffle_buffer)?
+        .with("decoder_only", args.decoder_only)?;
+    if args.decoder_only && args.init.is_none() && !args.resume {
+        bail!(
+            "--decoder-only true needs --init DIR: the autoencoder whose encoder is kept (or \
+             --resume of a decoder-only run)"
+        );
+    }
     let resume_at = RunState::resume_point(&args.out, args.resume, &settings, args.steps)?;
     let plain = crate::device::device(&args.device)?;
     let device = plain.clone().autodiff();
@@ -420,11 +434,23 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
     };
     if let Some(dir) = args.init.as_ref().filter(|_| resume_at.is_none()) {
         let source = Autoencoder::load(dir, &plain)?;
-        let t = config.temporal_factor;
-        config = AutoencoderConfig {
-            temporal_factor: t,
-            ..source.config
-        };
+        let s = source.config.temporal_factor;
+        if args.decoder_only {
+            // The encoder is the checkpoint's, so its grouping is too.
+            if let Some(t) = args.temporal_factor.filter(|&t| t != s) {
+                bail!(
+                    "--temporal-factor {t}: --decoder-only keeps {}'s encoder, which groups {s} frames",
+                    dir.display()
+                );
+            }
+            config = source.config;
+        } else {
+            let t = config.temporal_factor;
+            config = AutoencoderConfig {
+                temporal_factor: t,
+                ..source.config
+            };
+        }
     }
     let g = config.temporal_factor;
     // A clip may start at every frame that leaves `g` frames.
@@ -449,6 +475,13 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             model
         }
         None => match &args.init {
+            Some(dir) if args.decoder_only => {
+                eprintln!(
+                    "training the decoder of {}, its encoder kept",
+                    dir.display()
+                );
+                Autoencoder::load(dir, &device)?
+            }
             Some(dir) => {
                 eprintln!("starting from {}", dir.display());
                 Autoencoder::load_trunk(dir, &config, &device)?
@@ -584,6 +617,18 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             (!masks.is_empty())
                 .then(|| moving_weights(masks, self.size, args.moving_weight as f32, device))
         };
+        // With `--decoder-only` the encoder's parameters are not tracked, so they get no
+        // gradient and AdamW (weight decay included) leaves them as they are.
+        let frozen;
+        let model = if args.decoder_only {
+            frozen = Autoencoder {
+                encoder: model.encoder.clone().no_grad(),
+                ..model.clone()
+            };
+            &frozen
+        } else {
+            model
+        };
         let mut loss =
             model.reconstruction_loss(frames_to_tensor(&frames, device), weights(&masks));
         if g > 1 {
@@ -646,9 +691,10 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             .take()
             .filter(|r| r.step == done)
             .ok_or_else(|| anyhow::anyhow!("no evaluation at step {done} to save beside"))?;
-        if done == self.args.steps {
+        if done == self.args.steps && !self.args.decoder_only {
             // Unit-variance latents for the diffusion model (the std was measured on latents
-            // already multiplied by the current scale, e.g. one inherited through --init).
+            // already multiplied by the current scale, e.g. one inherited through --init). A
+            // decoder-only run keeps its encoder's scale: world models read those latents.
             valid.config.latent_scale /= report.latent_std.max(1e-6);
         }
         valid.save(out)?;
