@@ -220,6 +220,15 @@ fn the_shipped_tokenizer_reconstructs_held_out_actions() {
                 let v = e["probe_r2"][key].as_f64();
                 assert!(v.is_some_and(|x| x.is_finite() && x <= 1.0), "{key}: {e}");
             }
+            // One motion probe per real dimension of the embodiment.
+            let dims = e["probe_r2"]["motion_by_dimension"].as_array().unwrap();
+            let humanoid = e["embodiment"].as_str().unwrap().ends_with("humanoid");
+            let expected = if humanoid { 5 } else { 8 };
+            assert_eq!(dims.len(), expected, "{e}");
+            assert!(
+                dims.iter().all(|v| v.as_f64().is_some_and(|x| x <= 1.0)),
+                "{e}"
+            );
         }
     }
     for (n, b) in new.iter().zip(&before) {

@@ -95,6 +95,10 @@ struct Probe {
     actions_given_state: Option<f64>,
     /// The same actions from the state alone: what the features add is the difference.
     actions_from_state: Option<f64>,
+    /// Per real dimension (in the embodiment's order), the window's motion `a_t − s` at every
+    /// step from the features and the state: a pooled R² can hide a dimension that moves the
+    /// pixels (a wrist's position) behind ones that barely do (fingers).
+    motion_by_dimension: Vec<Option<f64>>,
 }
 
 impl Probe {
@@ -103,6 +107,7 @@ impl Probe {
         let a = wmunit_data::UNIFIED_DIM;
         let (mut state, mut last, mut motion) = (Vec::new(), Vec::new(), Vec::new());
         let (mut actions, mut with_state) = (Vec::new(), Vec::new());
+        let mut by_dimension: Vec<Vec<Vec<f32>>> = Vec::new();
         for (w, f) in windows.iter().zip(features) {
             let h = w.actions.len() / a;
             let real: Vec<usize> = (0..a).filter(|&i| w.action_mask[i]).collect();
@@ -114,6 +119,10 @@ impl Probe {
                     .flat_map(|t| real.iter().map(move |&i| w.actions[t * a + i]))
                     .collect::<Vec<f32>>(),
             );
+            by_dimension.resize(by_dimension.len().max(real.len()), Vec::new());
+            for (k, &i) in real.iter().enumerate() {
+                by_dimension[k].push((0..h).map(|t| w.actions[t * a + i] - w.state[i]).collect());
+            }
             state.push(s);
             last.push(real.iter().map(|&i| end[i]).collect::<Vec<f32>>());
             motion.push(
@@ -130,6 +139,10 @@ impl Probe {
             motion: held_out_r2(features, &motion, &episodes),
             actions_given_state: held_out_r2(&with_state, &actions, &episodes),
             actions_from_state: held_out_r2(&state, &actions, &episodes),
+            motion_by_dimension: by_dimension
+                .iter()
+                .map(|targets| held_out_r2(&with_state, targets, &episodes))
+                .collect(),
         }
     }
 }
@@ -525,6 +538,22 @@ fn print(report: &Report, sources: &[Source; 2]) {
                 r2(r.probe_r2.motion),
                 r2(r.probe_r2.actions_given_state),
                 r2(r.probe_r2.actions_from_state)
+            );
+        }
+    }
+    println!("  motion a_t − s per dimension (features and state), held-out R²");
+    for t in &report.tokenizers {
+        for r in &t.reconstruction {
+            let dims: Vec<String> = r
+                .probe_r2
+                .motion_by_dimension
+                .iter()
+                .map(|v| r2(*v))
+                .collect();
+            println!(
+                "  {:<40} {}",
+                format!("{} on {}", t.checkpoint, r.embodiment),
+                dims.join(" ")
             );
         }
     }

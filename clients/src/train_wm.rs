@@ -742,14 +742,17 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
     let (sources, (w, h)) =
         load_sources(&args.data, &autoencoder, &tokenizer_norms, cache, &plain)?;
-    // Drawn for the feature statistics and the bottleneck fit; `raw` without a fit needs none.
-    let stat = if tokenizer.is_some() || args.bottleneck_fit {
-        stat_chunks(&sources, args.horizon, g, args.seed)?
-    } else {
-        Vec::new()
+    // Drawn on first use, for the feature statistics or the bottleneck fit: `raw` without a
+    // fit and an `--init` that keeps its tokenizer need none.
+    let stat_cell = std::cell::OnceCell::new();
+    let stat = || -> anyhow::Result<&Vec<ChunkBatch>> {
+        stat_cell
+            .get_or_init(|| stat_chunks(&sources, args.horizon, g, args.seed))
+            .as_ref()
+            .map_err(|e| anyhow::anyhow!("{e:#}"))
     };
     let measure_features = |adaln: bool, whiten: bool| match &tokenizer {
-        Some(tok) => feature_statistics(tok, &stat, adaln, whiten),
+        Some(tok) => feature_statistics(tok, stat()?, adaln, whiten),
         None => Ok(UnitFeatures::default()),
     };
     let mut config = match &args.init {
@@ -1061,11 +1064,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             model = model.with_zero_cross_attention()?;
         }
         if args.bottleneck_fit {
+            let stat = stat()?;
             let (fit, r2) = bottleneck_fit(
                 cond,
                 tokenizer.as_ref(),
                 &config.unit_features,
-                &stat,
+                stat,
                 config.dit.cond_bottleneck,
                 &plain,
             )?;
