@@ -2,8 +2,8 @@
 //! datasets. With `--temporal-factor T > 1` a batch is groups of `T` consecutive frames, plus a
 //! quarter as many lone frames (how a conditioning frame is coded); `--init` starts from another
 //! autoencoder's layers, e.g. a trained per-frame one, and with `--decoder-only true` trains
-//! only its decoder, the encoder and latent scale kept bit for bit. `--moving-weight` weighs the loss up on
-//! the pixels of the effector and the objects (exact masks on benchmark datasets). Every
+//! only its decoder, the encoder and latent scale kept bit for bit. `--moving-weight` weighs the
+//! loss up on the pixels of the effector and the objects (exact masks on benchmark datasets). Every
 //! checkpoint is evaluated on held-out episodes — PSNR/SSIM, the moving-region PSNR, and on
 //! benchmark datasets where the effector and the task object are found in the reconstructions
 //! — and the row appended to `training_eval.jsonl`; `--resume` continues exactly (weights,
