@@ -23,7 +23,8 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     let data = p("humanoid");
     common::generate_tabletop(&data, "humanoid", 2, false, 5);
     let ae = p("ae");
-    let train_to = |out: &str, steps: &str, extra: &[&str]| {
+    // `train autoencoder` on the dataset, 2 clips a step, a checkpoint every step.
+    let train_run = |out: &str, steps: &str, extra: &[&str]| {
         let mut args = vec![
             "train",
             "autoencoder",
@@ -35,6 +36,16 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
             steps,
             "--batch",
             "2",
+            "--moving-weight",
+            "4",
+            "--save-every",
+            "1",
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    let train_to = |out: &str, steps: &str, extra: &[&str]| {
+        let mut args = vec![
             "--temporal-factor",
             "4",
             "--patch",
@@ -45,13 +56,9 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
             "16",
             "--latent-channels",
             "4",
-            "--moving-weight",
-            "4",
-            "--save-every",
-            "1",
         ];
         args.extend(extra);
-        run(&args)
+        train_run(out, steps, &args)
     };
     let train = |extra: &[&str]| train_to(&ae, "2", extra);
     assert_eq!(train(&["--stop-at", "1"]), ExitCode::SUCCESS);
@@ -93,28 +100,9 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     // resumed, and refused without --init or with another grouping.
     let dec = p("ae_dec");
     let decoder_only = |extra: &[&str]| {
-        let mut args = vec![
-            "train",
-            "autoencoder",
-            "--data",
-            &data,
-            "--out",
-            &dec,
-            "--steps",
-            "3",
-            "--batch",
-            "2",
-            "--moving-weight",
-            "4",
-            "--save-every",
-            "1",
-            "--lr",
-            "1e-2",
-            "--decoder-only",
-            "true",
-        ];
+        let mut args = vec!["--lr", "1e-2", "--decoder-only", "true"];
         args.extend(extra);
-        run(&args)
+        train_run(&dec, "3", &args)
     };
     assert_eq!(decoder_only(&[]), ExitCode::FAILURE);
     assert_eq!(
