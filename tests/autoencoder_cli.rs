@@ -141,6 +141,25 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     );
     let state = std::fs::read_to_string(dir.path().join("ae_dec/train_state.json")).unwrap();
     assert!(state.contains("\"decoder_only\": true"), "{state}");
+    // The decoder-only run keeps the encoder's latent channels.
+    assert_eq!(
+        decoder_only(&["--init", &ae, "--latent-channels", "6"]),
+        ExitCode::FAILURE
+    );
+
+    // A wider latent from the checkpoint (the model test checks that it starts as the same
+    // reconstruction); a narrower one is refused.
+    let wide = p("ae_wide");
+    let widen =
+        |channels: &str| train_run(&wide, "1", &["--init", &ae, "--latent-channels", channels]);
+    assert_eq!(widen("2"), ExitCode::FAILURE);
+    assert_eq!(widen("6"), ExitCode::SUCCESS);
+    assert_eq!(config(&wide)["latent_channels"], 6);
+    let bytes = std::fs::read(Path::new(&wide).join("model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let shape = |name: &str| st.tensor(name).unwrap().shape().to_vec();
+    assert_eq!(shape("encoder.conv_out.weight"), [6, 16, 3, 3]);
+    assert_eq!(shape("decoder.conv_in.weight"), [16, 6, 3, 3]);
 
     // Reconstruct a video of the checkpoint's size: 9 frames = 1 + 2 groups of 4.
     let ds = wmunit_data::lerobot::LeRobotDataset::open(&dir.path().join("humanoid")).unwrap();

@@ -55,9 +55,10 @@ pub struct AutoencoderArgs {
     save_every: usize,
     #[arg(long, default_value_t = 50)]
     log_every: usize,
-    /// Latent channels.
-    #[arg(long, default_value_t = 8)]
-    latent_channels: usize,
+    /// Latent channels. Default 8; with `--init`, the checkpoint's, and more than the
+    /// checkpoint's widens its latent (the new channels start unused: the same reconstruction).
+    #[arg(long)]
+    latent_channels: Option<usize>,
     /// Frames per latent frame after the first (1: every frame coded alone; 4: Cosmos-like).
     /// Default 1; with `--decoder-only`, the `--init` checkpoint's.
     #[arg(long)]
@@ -125,7 +126,7 @@ impl AutoencoderArgs {
         };
         let config = AutoencoderConfig {
             channels,
-            latent_channels: self.latent_channels,
+            latent_channels: self.latent_channels.unwrap_or(8),
             temporal_factor: self.temporal_factor.unwrap_or(1),
             patch: self.patch,
             mid_blocks: self.mid_blocks,
@@ -443,11 +444,33 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
                     dir.display()
                 );
             }
+            if let Some(c) = args
+                .latent_channels
+                .filter(|&c| c != source.config.latent_channels)
+            {
+                bail!(
+                    "--latent-channels {c}: --decoder-only keeps {}'s encoder, which has {}",
+                    dir.display(),
+                    source.config.latent_channels
+                );
+            }
             config = source.config;
         } else {
             let t = config.temporal_factor;
+            let c = args
+                .latent_channels
+                .unwrap_or(source.config.latent_channels);
+            if c < source.config.latent_channels {
+                bail!(
+                    "--latent-channels {c}: {} has {}; a latent can be widened from a \
+                     checkpoint, not narrowed",
+                    dir.display(),
+                    source.config.latent_channels
+                );
+            }
             config = AutoencoderConfig {
                 temporal_factor: t,
+                latent_channels: c,
                 ..source.config
             };
         }
@@ -484,7 +507,24 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             }
             Some(dir) => {
                 eprintln!("starting from {}", dir.display());
-                Autoencoder::load_trunk(dir, &config, &device)?
+                let source = Autoencoder::load(dir, &plain)?.config.latent_channels;
+                let trunk = AutoencoderConfig {
+                    latent_channels: source,
+                    ..config.clone()
+                };
+                let model = Autoencoder::load_trunk(dir, &trunk, &device)?;
+                if config.latent_channels > source {
+                    eprintln!(
+                        "widening its latent from {source} to {} channels",
+                        config.latent_channels
+                    );
+                    device.seed(args.seed);
+                    model
+                        .widen_latent(config.latent_channels, &device)
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?
+                } else {
+                    model
+                }
             }
             None => {
                 // Seeded, so a rerun (or a resumed run) starts from the same weights.

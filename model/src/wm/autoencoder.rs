@@ -622,6 +622,62 @@ impl Autoencoder {
         }
         Ok(model)
     }
+
+    /// The same model with `latent_channels` (more than its own) latent channels: the
+    /// encoder's new output channels start at a fresh initialisation and the decoder's weights
+    /// on them at zero, so the wider model reconstructs exactly as this one until training
+    /// gives the new channels a use (the gradient reaches the decoder's zero weights first).
+    pub fn widen_latent(
+        self,
+        latent_channels: usize,
+        device: &Device,
+    ) -> Result<Autoencoder, String> {
+        let old = self.config.latent_channels;
+        if latent_channels <= old {
+            return Err(format!(
+                "widening to {latent_channels} latent channels: the model has {old} already"
+            ));
+        }
+        let extra = latent_channels - old;
+        let Autoencoder {
+            mut encoder,
+            mut decoder,
+            mut config,
+        } = self;
+        let last = config.last_width();
+        let fresh = conv3(last, extra, 1, device);
+        let out = encoder.conv_out;
+        encoder.conv_out = Conv2d {
+            weight: Param::from_tensor(
+                Tensor::cat(vec![out.weight.val(), fresh.weight.val()], 0).detach(),
+            ),
+            bias: out
+                .bias
+                .zip(fresh.bias)
+                .map(|(a, b)| Param::from_tensor(Tensor::cat(vec![a.val(), b.val()], 0).detach())),
+            ..out
+        };
+        let into = decoder.conv_in;
+        decoder.conv_in = Conv2d {
+            weight: Param::from_tensor(
+                Tensor::cat(
+                    vec![
+                        into.weight.val(),
+                        Tensor::zeros([last, extra, 3, 3], device),
+                    ],
+                    1,
+                )
+                .detach(),
+            ),
+            ..into
+        };
+        config.latent_channels = latent_channels;
+        Ok(Autoencoder {
+            encoder,
+            decoder,
+            config,
+        })
+    }
 }
 
 #[cfg(test)]
@@ -730,6 +786,47 @@ mod tests {
         let e = Autoencoder::load_trunk(&dir, &other, &device).unwrap_err();
         assert!(e.to_string().contains("channels"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn widening_the_latent_keeps_the_reconstruction_and_trains_the_new_channels() {
+        // On an autodiff device, so the same model also takes a training step below.
+        let device = Device::flex().autodiff();
+        let ae = small(4).init(&device);
+        let video = Tensor::<5>::random(
+            [1, 5, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let z = ae.encode(video.clone());
+        let before = ae.decode(z.clone());
+        let wide = ae.clone().widen_latent(6, &device).unwrap();
+        assert_eq!(wide.config.latent_channels, 6);
+        let zw = wide.encode(video.clone());
+        assert_eq!(zw.dims(), [1, 2, 6, 4, 4]);
+        // The old channels are the old latents; the new ones carry something (fresh weights).
+        assert!(max_abs(zw.clone().narrow(2, 0, 4), z) < 1e-6);
+        assert!(zw.clone().narrow(2, 4, 2).abs().max().into_scalar::<f32>() > 1e-4);
+        let d = max_abs(wide.decode(zw), before);
+        assert!(d < 1e-5, "{d}");
+        // One training step moves the decoder's weights on the new channels off zero.
+        let frames = video.narrow(1, 1, 4).reshape([4, 3, 32, 32]);
+        let loss = wide.reconstruction_loss(frames, None);
+        let grads = loss.backward();
+        let g = wide.decoder.conv_in.weight.grad(&grads).unwrap();
+        let [o, _, kh, kw] = g.dims();
+        let new = g
+            .slice([0..o, 4..6, 0..kh, 0..kw])
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(
+            new > 0.0,
+            "no gradient on the new channels' decoder weights"
+        );
+        // Not wider: refused, naming both counts.
+        let e = ae.widen_latent(4, &device).unwrap_err();
+        assert!(e.contains('4') && e.contains("already"), "{e}");
     }
 
     #[test]
