@@ -155,6 +155,11 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(widen("2"), ExitCode::FAILURE);
     assert_eq!(widen("6"), ExitCode::SUCCESS);
     assert_eq!(config(&wide)["latent_channels"], 6);
+    assert_eq!(
+        config(&wide)["temporal_factor"],
+        4,
+        "not the checkpoint's grouping"
+    );
     let bytes = std::fs::read(Path::new(&wide).join("model.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let shape = |name: &str| st.tensor(name).unwrap().shape().to_vec();

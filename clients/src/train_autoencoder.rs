@@ -60,7 +60,8 @@ pub struct AutoencoderArgs {
     #[arg(long)]
     latent_channels: Option<usize>,
     /// Frames per latent frame after the first (1: every frame coded alone; 4: Cosmos-like).
-    /// Default 1; with `--decoder-only`, the `--init` checkpoint's.
+    /// Default 1; with `--init`, the checkpoint's (another value adds or replaces the temporal
+    /// layers, e.g. a 4× model from a per-frame one; refused with `--decoder-only`).
     #[arg(long)]
     temporal_factor: Option<usize>,
     /// Pixel cell moved onto channels before the first convolution (1: none). The spatial
@@ -456,7 +457,7 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
             }
             config = source.config;
         } else {
-            let t = config.temporal_factor;
+            let t = args.temporal_factor.unwrap_or(s);
             let c = args
                 .latent_channels
                 .unwrap_or(source.config.latent_channels);

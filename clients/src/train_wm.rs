@@ -101,7 +101,8 @@ pub struct WmArgs {
     eval_episodes: usize,
     #[arg(long, default_value_t = 3)]
     eval_chunks: usize,
-    /// Directory caching each dataset's latents (keyed by dataset path and autoencoder weights).
+    /// Directory caching each dataset's latents (keyed by the dataset's path and the autoencoder's
+    /// encoder and config: a decoder fine-tuned alone keeps them).
     #[arg(long)]
     latent_cache: Option<PathBuf>,
     /// Continue from `--out`'s last checkpoint: weights, EMA, step and AdamW's moments.
@@ -338,11 +339,34 @@ fn same_tokenizer(a: &Path, b: &Path) -> anyhow::Result<bool> {
     Ok(parse(&wa, a)? == parse(&wb, b)?)
 }
 
-/// FNV-1a of a file: names latent caches after the autoencoder weights that made them.
-fn file_hash(path: &Path) -> anyhow::Result<u64> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    Ok(bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+/// FNV-1a, continued from `h`.
+fn fnv(h: u64, bytes: &[u8]) -> u64 {
+    bytes
+        .iter()
+        .fold(h, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// Names latent caches after what made the latents: the autoencoder's config (its latent scale
+/// included) and its encoder's tensors, by name, type, shape and bytes in name order. Not the
+/// decoder's, so a decoder fine-tuned alone (`train autoencoder --decoder-only`) keeps the cache.
+fn encoder_hash(dir: &Path) -> anyhow::Result<u64> {
+    let read = |file: &str| {
+        let path = dir.join(file);
+        std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))
+    };
+    let weights = read("model.safetensors")?;
+    let st = safetensors::SafeTensors::deserialize(&weights)
+        .map_err(|e| anyhow::anyhow!("{}/model.safetensors: {e}", dir.display()))?;
+    let mut tensors = st.tensors();
+    tensors.retain(|(name, _)| name.starts_with("encoder."));
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let h = fnv(0xcbf2_9ce4_8422_2325, &read("config.json")?);
+    Ok(tensors.iter().fold(h, |h, (name, t)| {
+        let h = fnv(
+            h,
+            format!("{name} {:?} {:?}", t.dtype(), t.shape()).as_bytes(),
+        );
+        fnv(h, t.data())
     }))
 }
 
@@ -398,11 +422,7 @@ fn load_sources(
         let cache_file = match cache {
             Some((dir, ae)) => {
                 let name = std::fs::canonicalize(path).unwrap_or_else(|_| path.clone());
-                let tag = name
-                    .display()
-                    .to_string()
-                    .bytes()
-                    .fold(ae, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+                let tag = fnv(ae, name.display().to_string().as_bytes());
                 dir.join(format!("latents-{tag:016x}.safetensors"))
             }
             None => std::env::temp_dir().join(format!(
@@ -737,9 +757,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         _ => Vec::new(),
     };
 
-    let ae_hash = file_hash(&args.autoencoder.join("model.safetensors"))?
-        ^ file_hash(&args.autoencoder.join("config.json"))?.rotate_left(1);
-    let cache = args.latent_cache.as_deref().map(|d| (d, ae_hash));
+    let cache = match &args.latent_cache {
+        Some(d) => Some((d.as_path(), encoder_hash(&args.autoencoder)?)),
+        None => None,
+    };
     let (sources, (w, h)) =
         load_sources(&args.data, &autoencoder, &tokenizer_norms, cache, &plain)?;
     // Drawn on first use, for the feature statistics or the bottleneck fit: `raw` without a
@@ -1563,4 +1584,43 @@ pub fn evaluate(
         controllability,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmunit_model::wm::autoencoder::{Autoencoder, AutoencoderConfig};
+
+    #[test]
+    fn the_latent_cache_key_follows_the_encoder_and_the_config_not_the_decoder() {
+        let device = Device::flex();
+        let config = AutoencoderConfig {
+            channels: vec![8, 8],
+            latent_channels: 4,
+            ..AutoencoderConfig::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let key = |name: &str, ae: &Autoencoder| {
+            let d = dir.path().join(name);
+            ae.save(&d).unwrap();
+            encoder_hash(&d).unwrap()
+        };
+        let (a, b) = (config.init(&device), config.init(&device));
+        let base = key("a", &a);
+        let new_decoder = Autoencoder {
+            encoder: a.encoder.clone(),
+            decoder: b.decoder.clone(),
+            config: a.config.clone(),
+        };
+        assert_eq!(key("decoder", &new_decoder), base);
+        let new_encoder = Autoencoder {
+            encoder: b.encoder.clone(),
+            ..new_decoder.clone()
+        };
+        assert_ne!(key("encoder", &new_encoder), base);
+        let mut rescaled = a.clone();
+        rescaled.config.latent_scale = 0.5;
+        assert_ne!(key("scale", &rescaled), base);
+        assert!(encoder_hash(&dir.path().join("missing")).is_err());
+    }
 }
