@@ -275,6 +275,57 @@ fn train_world_models_and_run_the_demos() {
     );
     // A raw checkpoint has no tokenizer to lend: refused.
     assert_eq!(fine_tune(&raw, &p("wm_no_tok"), None), ExitCode::FAILURE);
+    // An autoencoder widened to more latent channels: `--init` widens the DiT's latent input
+    // and output to them; a checkpoint on more channels than the autoencoder's is refused.
+    let ae_wide = p("ae_wide");
+    let widen = [
+        "train",
+        "autoencoder",
+        "--data",
+        &human,
+        "--out",
+        &ae_wide,
+        "--init",
+        &ae_dir,
+        "--latent-channels",
+        "12",
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+    ];
+    assert_eq!(run(&widen), ExitCode::SUCCESS);
+    let on_wide = |autoencoder: &str, init: &str, out: &str| {
+        let args = [
+            "train",
+            "wm",
+            "--data",
+            &human,
+            "--autoencoder",
+            autoencoder,
+            "--cond",
+            "raw",
+            "--init",
+            init,
+            "--out",
+            out,
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--latent-cache",
+            &cache,
+        ];
+        run(&args)
+    };
+    let wm_wide = p("wm_raw_wide");
+    assert_eq!(on_wide(&ae_wide, &raw, &wm_wide), ExitCode::SUCCESS);
+    let wide = WorldModel::load(Path::new(&wm_wide), &Device::flex()).unwrap();
+    assert_eq!(wide.config.dit.latent_channels, 12);
+    assert_eq!(
+        on_wide(&ae_dir, &wm_wide, &p("wm_narrowed")),
+        ExitCode::FAILURE
+    );
     // Per-frame UniT features: `--init` splits the shared AdaLN weights into one copy per
     // generated latent frame (never merged back); a new model can start with them; `raw` has
     // no features to split.

@@ -988,6 +988,20 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             "--unit-per-frame, --unit-state and --unit-cross-attention false need a mode with a tokenizer and --unit-adaln true"
         );
     }
+    // An `--init` checkpoint on fewer latent channels than the autoencoder's (one widened by
+    // `train autoencoder --latent-channels`) is widened to them; the reverse cannot be.
+    let source_channels = config.dit.latent_channels;
+    let ae_channels = autoencoder.config.latent_channels;
+    if source_channels != ae_channels {
+        if source_channels > ae_channels {
+            bail!(
+                "--init {} reads latents of {source_channels} channels, --autoencoder {} makes {ae_channels}",
+                args.init.as_deref().unwrap_or(Path::new("")).display(),
+                args.autoencoder.display()
+            );
+        }
+        config.dit.latent_channels = ae_channels;
+    }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
     if splits_frame_embed {
         if config.unit_features.state {
@@ -1046,9 +1060,11 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         restored.announce(&args.out, step);
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
-        if splits_frame_embed {
+        let widens = source_channels != config.dit.latent_channels;
+        if splits_frame_embed || widens {
             model = DitConfig {
                 frame_cond_dim: unsplit_frame_cond_dim,
+                latent_channels: source_channels,
                 ..config.dit.clone()
             }
             .init(&device);
@@ -1059,6 +1075,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         if splits_frame_embed {
             model = model.split_frame_embed(frames);
+        }
+        if widens {
+            model = model.widen_latent(config.dit.latent_channels)?;
+            eprintln!(
+                "its latent input widened from {source_channels} to {} channels (the new ones start unread)",
+                config.dit.latent_channels
+            );
         }
         if let Some((name, _)) = loaded
             .missing

@@ -353,6 +353,46 @@ impl Dit {
         self
     }
 
+    /// The same network for latents of `latent_channels` channels, more than its own (an
+    /// autoencoder widened by `train autoencoder --latent-channels`): the input maps read the
+    /// new channels through zero weights and the output predicts zero velocity on them, so it
+    /// starts as the old network on the old channels. A patch's features are channel-major
+    /// ([`patchify`]), so the new channels' features follow the old ones'.
+    pub fn widen_latent(mut self, latent_channels: usize) -> Result<Dit, WmError> {
+        let old = self.config.latent_channels;
+        if latent_channels <= old {
+            return Err(WmError::invalid(
+                "widened latent channels",
+                format!("more than the DiT's {old}, got {latent_channels}"),
+            ));
+        }
+        let p2 = self.config.patch * self.config.patch;
+        let extra = (latent_channels - old) * p2;
+        let d = self.config.hidden;
+        let widen_input = |layer: &mut Linear| {
+            let w = layer.weight.val();
+            let zeros = Tensor::<2>::zeros([extra, d], &w.device());
+            layer.weight = Param::from_tensor(Tensor::cat(vec![w, zeros], 0).detach());
+        };
+        widen_input(&mut self.patch_in);
+        if let Some(ci) = &mut self.context_in {
+            widen_input(ci);
+        }
+        let out = &mut self.patch_out;
+        let w = out.weight.val();
+        let device = w.device();
+        out.weight = Param::from_tensor(
+            Tensor::cat(vec![w, Tensor::zeros([d, extra], &device)], 1).detach(),
+        );
+        out.bias = out.bias.take().map(|b| {
+            Param::from_tensor(
+                Tensor::cat(vec![b.val(), Tensor::zeros([extra], &device)], 0).detach(),
+            )
+        });
+        self.config.latent_channels = latent_channels;
+        Ok(self)
+    }
+
     /// The same network with every block's cross-attention output projection zeroed, so the
     /// blocks start as if there were no cross-attention, as AdaLN-Zero starts the gated
     /// self-attention and MLP. The cross-attention is the one residual branch with no gate: at a
@@ -561,6 +601,43 @@ mod tests {
             let diff = (a - z).abs().max().into_scalar::<f32>();
             assert!(diff > 1e-4, "context {cdim} frame {fdim}: {diff}");
         }
+    }
+
+    /// Widened for more latent channels, the DiT predicts what it did on the old channels,
+    /// whatever the new ones hold, and zero velocity on the new ones.
+    #[test]
+    fn a_widened_dit_starts_as_the_old_one_on_the_old_channels() {
+        let device = Device::flex();
+        device.seed(3);
+        let tau = Tensor::<2>::from_floats([[1.0, 0.3, 0.3], [1.0, 0.8, 0.8]], &device);
+        let mut dit = DitConfig {
+            context_input: true,
+            ..tiny(0, 5)
+        }
+        .init(&device);
+        dit.patch_out = LinearConfig::new(24, 16).init(&device);
+        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(24, 144).init(&device);
+        }
+        let cond = DitCondition {
+            context: None,
+            per_frame: Some(Tensor::<3>::ones([2, 3, 5], &device)),
+        };
+        let x = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let before = dit.forward(x.clone(), tau.clone(), &cond);
+        let wide = dit.clone().widen_latent(6).unwrap();
+        assert_eq!(wide.config.latent_channels, 6);
+        let new = Tensor::<5>::random([2, 3, 2, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let v = wide.forward(Tensor::cat(vec![x, new], 2), tau, &cond);
+        assert_eq!(v.dims(), [2, 3, 6, 4, 4]);
+        let gap = (v.clone().narrow(2, 0, 4) - before)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(gap < 1e-5, "{gap}");
+        assert_eq!(v.narrow(2, 4, 2).abs().max().into_scalar::<f32>(), 0.0);
+        assert!(dit.widen_latent(4).is_err());
     }
 
     /// Zeroed cross-attention outputs make the context irrelevant at the start, while a random
