@@ -162,8 +162,9 @@ fn encode_matches_the_official_outputs() {
 }
 
 /// The shipped tokenizer (`weights/unit-tokenizer-tabletop`) loads and is the one its MANIFEST
-/// entry describes: on fresh held-out episodes its codes reconstruct the actions far better than
-/// the step-500 tokenizer inside `weights/wm-unit-tabletop` (measured 0.03–0.04 against 0.40).
+/// entry describes: on fresh held-out episodes its codes reconstruct the actions to an MSE below
+/// 0.1 (measured 0.03–0.04; the step-500 tokenizer shipped before it had 0.40), and it is the
+/// tokenizer inside the shipped unit world model.
 #[test]
 fn the_shipped_tokenizer_reconstructs_held_out_actions() {
     let dir = tempfile::tempdir().unwrap();
@@ -172,17 +173,19 @@ fn the_shipped_tokenizer_reconstructs_held_out_actions() {
         common::generate_tabletop(&p(kind), kind, 3, true, 11);
     }
     let weights = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights");
-    let (shipped, old) = (
-        weights.join("unit-tokenizer-tabletop"),
-        weights.join("wm-unit-tabletop/tokenizer"),
-    );
+    let shipped = weights.join("unit-tokenizer-tabletop");
+    let inside = weights.join("wm-unit-tabletop/tokenizer");
+    for file in ["model.safetensors", "config.json", "normalizers.json"] {
+        assert!(
+            std::fs::read(shipped.join(file)).unwrap() == std::fs::read(inside.join(file)).unwrap(),
+            "{file}: the unit world model's tokenizer is not the shipped one"
+        );
+    }
     let report = [
         "tokenizer",
         "report",
         "--checkpoint",
         shipped.to_str().unwrap(),
-        "--baseline",
-        old.to_str().unwrap(),
         "--data",
         &p("human"),
         "--data",
@@ -195,43 +198,35 @@ fn the_shipped_tokenizer_reconstructs_held_out_actions() {
         &std::fs::read_to_string(dir.path().join("report/report.json")).unwrap(),
     )
     .unwrap();
-    let mse = |t: usize| -> Vec<f64> {
-        r["tokenizers"][t]["reconstruction"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|e| e["action_mse"].as_f64().unwrap())
-            .collect()
-    };
-    let (new, before) = (mse(0), mse(1));
-    assert_eq!(new.len(), 2, "{r}");
+    let rows = r["tokenizers"][0]["reconstruction"].as_array().unwrap();
+    let mse: Vec<f64> = rows
+        .iter()
+        .map(|e| e["action_mse"].as_f64().unwrap())
+        .collect();
+    assert_eq!(mse.len(), 2, "{r}");
+    assert!(mse.iter().all(|&m| m < 0.1), "{mse:?}");
     // Every row has its five linear probes, each a finite R² (at most 1: these episodes give
     // far more than the 4 windows a probe needs); their arithmetic is tested in `linear_probe`.
-    for t in 0..2 {
-        for e in r["tokenizers"][t]["reconstruction"].as_array().unwrap() {
-            assert!(e["windows"].as_u64().unwrap() >= 4, "{e}");
-            for key in [
-                "state",
-                "last_action",
-                "motion",
-                "actions_given_state",
-                "actions_from_state",
-            ] {
-                let v = e["probe_r2"][key].as_f64();
-                assert!(v.is_some_and(|x| x.is_finite() && x <= 1.0), "{key}: {e}");
-            }
-            // One motion probe per real dimension of the embodiment.
-            let dims = e["probe_r2"]["motion_by_dimension"].as_array().unwrap();
-            let humanoid = e["embodiment"].as_str().unwrap().ends_with("humanoid");
-            let expected = if humanoid { 5 } else { 8 };
-            assert_eq!(dims.len(), expected, "{e}");
-            assert!(
-                dims.iter().all(|v| v.as_f64().is_some_and(|x| x <= 1.0)),
-                "{e}"
-            );
+    for e in rows {
+        assert!(e["windows"].as_u64().unwrap() >= 4, "{e}");
+        for key in [
+            "state",
+            "last_action",
+            "motion",
+            "actions_given_state",
+            "actions_from_state",
+        ] {
+            let v = e["probe_r2"][key].as_f64();
+            assert!(v.is_some_and(|x| x.is_finite() && x <= 1.0), "{key}: {e}");
         }
-    }
-    for (n, b) in new.iter().zip(&before) {
-        assert!(*n < 0.1 && *n < b / 4.0, "{new:?} against {before:?}");
+        // One motion probe per real dimension of the embodiment.
+        let dims = e["probe_r2"]["motion_by_dimension"].as_array().unwrap();
+        let humanoid = e["embodiment"].as_str().unwrap().ends_with("humanoid");
+        let expected = if humanoid { 5 } else { 8 };
+        assert_eq!(dims.len(), expected, "{e}");
+        assert!(
+            dims.iter().all(|v| v.as_f64().is_some_and(|x| x <= 1.0)),
+            "{e}"
+        );
     }
 }
