@@ -228,16 +228,17 @@ fn train_world_models_and_run_the_demos() {
     tok2_args[7] = &tok2;
     tok2_args.extend(["--seed", "5"]);
     assert_eq!(run(&tok2_args), ExitCode::SUCCESS);
-    let fine_tune_with = |init: &str, out: &str, tokenizer: Option<&str>, extra: &[&str]| {
+    // A one-step `train wm --init` run on `autoencoder`'s latents.
+    let from_init = |autoencoder: &str, cond: &str, init: &str, out: &str, extra: &[&str]| {
         let mut args = vec![
             "train",
             "wm",
             "--data",
             &human,
             "--autoencoder",
-            &ae_dir,
+            autoencoder,
             "--cond",
-            "unit",
+            cond,
             "--init",
             init,
             "--out",
@@ -249,9 +250,13 @@ fn train_world_models_and_run_the_demos() {
             "--latent-cache",
             &cache,
         ];
-        args.extend(tokenizer.iter().flat_map(|t| ["--tokenizer", t]));
         args.extend(extra);
         run(&args)
+    };
+    let fine_tune_with = |init: &str, out: &str, tokenizer: Option<&str>, extra: &[&str]| {
+        let mut extra = extra.to_vec();
+        extra.extend(tokenizer.iter().flat_map(|t| ["--tokenizer", t]));
+        from_init(&ae_dir, "unit", init, out, &extra)
     };
     let fine_tune =
         |init: &str, out: &str, tokenizer: Option<&str>| fine_tune_with(init, out, tokenizer, &[]);
@@ -295,29 +300,8 @@ fn train_world_models_and_run_the_demos() {
         "2",
     ];
     assert_eq!(run(&widen), ExitCode::SUCCESS);
-    let on_wide = |autoencoder: &str, init: &str, out: &str| {
-        let args = [
-            "train",
-            "wm",
-            "--data",
-            &human,
-            "--autoencoder",
-            autoencoder,
-            "--cond",
-            "raw",
-            "--init",
-            init,
-            "--out",
-            out,
-            "--steps",
-            "1",
-            "--batch",
-            "2",
-            "--latent-cache",
-            &cache,
-        ];
-        run(&args)
-    };
+    let on_wide =
+        |autoencoder: &str, init: &str, out: &str| from_init(autoencoder, "raw", init, out, &[]);
     let wm_wide = p("wm_raw_wide");
     assert_eq!(on_wide(&ae_wide, &raw, &wm_wide), ExitCode::SUCCESS);
     let wide = WorldModel::load(Path::new(&wm_wide), &Device::flex()).unwrap();

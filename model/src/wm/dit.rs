@@ -566,6 +566,16 @@ mod tests {
         }
     }
 
+    /// Re-draws the zero-started AdaLN-Zero gates and output layer of a `tiny` DiT, so the
+    /// residual stream (and with it every input) shows in the output.
+    fn open_gates(dit: &mut Dit, device: &Device) {
+        dit.patch_out = LinearConfig::new(24, 16).init(device);
+        dit.modulation_out = LinearConfig::new(24, 48).init(device);
+        for b in &mut dit.blocks {
+            b.modulation = LinearConfig::new(24, 144).init(device);
+        }
+    }
+
     #[test]
     fn patchify_round_trips() {
         let device = Device::flex();
@@ -591,11 +601,7 @@ mod tests {
             assert_eq!(v.dims(), [2, 3, 4, 4, 4]);
             assert_eq!(v.abs().max().into_scalar::<f32>(), 0.0);
             // With the zero layers re-drawn, the output depends on the condition.
-            dit.patch_out = LinearConfig::new(24, 16).init(&device);
-            dit.modulation_out = LinearConfig::new(24, 48).init(&device);
-            for b in &mut dit.blocks {
-                b.modulation = LinearConfig::new(24, 144).init(&device);
-            }
+            open_gates(&mut dit, &device);
             let a = dit.forward(x.clone(), tau.clone(), &cond(1.0));
             let z = dit.forward(x.clone(), tau.clone(), &cond(0.0));
             let diff = (a - z).abs().max().into_scalar::<f32>();
@@ -615,11 +621,7 @@ mod tests {
             ..tiny(0, 5)
         }
         .init(&device);
-        dit.patch_out = LinearConfig::new(24, 16).init(&device);
-        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
-        for b in &mut dit.blocks {
-            b.modulation = LinearConfig::new(24, 144).init(&device);
-        }
+        open_gates(&mut dit, &device);
         let cond = DitCondition {
             context: None,
             per_frame: Some(Tensor::<3>::ones([2, 3, 5], &device)),
@@ -649,12 +651,7 @@ mod tests {
         let x = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
         let tau = Tensor::<2>::from_floats([[1.0, 0.3, 0.3], [1.0, 0.8, 0.8]], &device);
         let mut dit = tiny(6, 5).init(&device);
-        // Open the AdaLN-Zero gates and the output layer, so the residual stream shows.
-        dit.patch_out = LinearConfig::new(24, 16).init(&device);
-        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
-        for b in &mut dit.blocks {
-            b.modulation = LinearConfig::new(24, 144).init(&device);
-        }
+        open_gates(&mut dit, &device);
         let with = |dit: &Dit, scale: f32| {
             let cond = DitCondition {
                 context: Some(Tensor::<3>::ones([2, 3, 6], &device) * scale),
@@ -706,11 +703,7 @@ mod tests {
             ..tiny(0, 5)
         }
         .init(&device);
-        dit.patch_out = LinearConfig::new(24, 16).init(&device);
-        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
-        for b in &mut dit.blocks {
-            b.modulation = LinearConfig::new(24, 144).init(&device);
-        }
+        open_gates(&mut dit, &device);
         let x = Tensor::<5>::random([1, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
         let tau = Tensor::<2>::from_floats([[1.0, 0.4, 0.7]], &device);
         let f = Tensor::<3>::random([1, 3, 5], Distribution::Normal(0.0, 1.0), &device);
@@ -795,11 +788,7 @@ mod tests {
     fn position_input_starts_as_a_no_op_and_then_tells_places_apart() {
         let device = Device::flex();
         let mut dit = tiny(0, 5).init(&device);
-        dit.patch_out = LinearConfig::new(24, 16).init(&device);
-        dit.modulation_out = LinearConfig::new(24, 48).init(&device);
-        for b in &mut dit.blocks {
-            b.modulation = LinearConfig::new(24, 144).init(&device);
-        }
+        open_gates(&mut dit, &device);
         // A uniform input: every token of a frame is the same.
         let x = Tensor::<5>::ones([1, 2, 4, 4, 4], &device) * 0.5;
         let tau = Tensor::<2>::from_floats([[1.0, 0.4]], &device);
