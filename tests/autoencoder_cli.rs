@@ -265,6 +265,20 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
         "{truth}"
     );
     assert_eq!(truth["object_found"], 1.0);
+    // The per-colour rows split the reconstruction's frames by the episodes' task colours.
+    let by_colour = section["reconstruction_by_colour"].as_object().unwrap();
+    let sum = |key: &str| -> u64 { by_colour.values().map(|l| l[key].as_u64().unwrap()).sum() };
+    assert_eq!(sum("frames"), 18);
+    assert_eq!(
+        sum("object_frames"),
+        section["reconstruction"]["object_frames"].as_u64().unwrap()
+    );
+    assert!(
+        by_colour.keys().all(|name| wmunit_data::tabletop::COLOURS
+            .iter()
+            .any(|(c, _)| c == name)),
+        "{by_colour:?}"
+    );
     assert!(
         section["dataset_vs_render_psnr_db"]["mean"]
             .as_f64()

@@ -9,14 +9,18 @@
 //!   position, and the task object's detector on it against the same detector on the dataset
 //!   frame. Both locators are validated first on the dataset's own frames (their own error),
 //!   and the effector's also on frames of the same episode where the effector is elsewhere (at
-//!   least `SEARCH + 6` px away: how often it finds an effector that is not there).
+//!   least `SEARCH + 6` px away: how often it finds an effector that is not there). The
+//!   reconstruction's locators are also reported per task-object colour, since the detector
+//!   reads the paint's hue and a colour the autoencoder shifts is missed in every frame.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::bail;
 use clap::Args;
 use serde::Serialize;
+use wmunit_data::tabletop::COLOURS;
 use wmunit_data::{LeRobotDataset, LoadedEpisode};
 use wmunit_metrics::lpips::Lpips;
 use wmunit_metrics::region::{self, Mask};
@@ -76,6 +80,10 @@ pub struct DatasetReport {
     /// Benchmark datasets: the locators on the reconstructions.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reconstruction: Option<Localisation>,
+    /// Benchmark datasets: the locators on the reconstructions of the episodes whose task
+    /// object has each colour (`object_frames` counts that colour's visible frames).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reconstruction_by_colour: Option<BTreeMap<String, Localisation>>,
     /// The same locators on the dataset's own frames (their own error).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub locators_on_truth: Option<Localisation>,
@@ -174,6 +182,14 @@ fn describe(s: &DatasetReport) -> String {
                 .map(|v| format!("; effector found where it is not in {:.1}%", 100.0 * v))
                 .unwrap_or_default()
         );
+        if let Some(by) = &s.reconstruction_by_colour {
+            let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v));
+            let parts: Vec<String> = by
+                .iter()
+                .map(|(name, l)| format!("{name} {} of {}", pct(l.object_found), l.object_frames))
+                .collect();
+            line += &format!("\n  task object found, by colour: {}", parts.join(", "));
+        }
     }
     line
 }
@@ -199,6 +215,7 @@ fn evaluate_dataset(
         Summary::default(),
     );
     let (mut recon_loc, mut truth_loc) = (LocalisationSum::default(), LocalisationSum::default());
+    let mut by_colour: BTreeMap<String, LocalisationSum> = BTreeMap::new();
     let (mut elsewhere_found, mut elsewhere_frames) = (0usize, 0usize);
     let mut coding = Summary::default();
     let (mut masked, mut pixels, mut frames_total) = (0usize, 0usize, 0usize);
@@ -252,6 +269,12 @@ fn evaluate_dataset(
             let indices: Vec<usize> = (0..len).collect();
             let refs: Vec<&Frame> = frames.iter().collect();
             recon_loc.add(t, &indices, &reconstruction, &refs);
+            by_colour.entry(colour_name(t.colour)).or_default().add(
+                t,
+                &indices,
+                &reconstruction,
+                &refs,
+            );
             truth_loc.add(t, &indices, &frames, &refs);
             // Negatives: template k on the frame farthest in time whose effector is out of the
             // search window's reach.
@@ -296,12 +319,26 @@ fn evaluate_dataset(
         moving_share: masked as f64 / pixels.max(1) as f64,
         dataset_vs_render_psnr_db: tabletop.as_ref().map(|_| coding.aggregate()),
         reconstruction: tabletop.as_ref().map(|_| recon_loc.finish()),
+        reconstruction_by_colour: tabletop.as_ref().map(|_| {
+            by_colour
+                .iter()
+                .map(|(name, sum)| (name.clone(), sum.finish()))
+                .collect()
+        }),
         locators_on_truth: tabletop.as_ref().map(|_| truth_loc.finish()),
         effector_found_elsewhere: (elsewhere_frames > 0)
             .then(|| elsewhere_found as f64 / elsewhere_frames as f64),
     };
     let first = first.ok_or_else(|| anyhow::anyhow!("{}: no episodes", path.display()))?;
     Ok((section, first))
+}
+
+/// The benchmark's name for a paint (`COLOURS`), or its RGB when it is none of them.
+fn colour_name(colour: [f32; 3]) -> String {
+    COLOURS
+        .iter()
+        .find(|(_, c)| *c == colour)
+        .map_or_else(|| format!("{colour:?}"), |(name, _)| (*name).to_string())
 }
 
 /// Frames shown per dataset in the picture.
