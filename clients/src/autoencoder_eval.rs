@@ -268,13 +268,14 @@ fn evaluate_dataset(
             coding.add(p / len as f64);
             let indices: Vec<usize> = (0..len).collect();
             let refs: Vec<&Frame> = frames.iter().collect();
-            recon_loc.add(t, &indices, &reconstruction, &refs);
-            by_colour.entry(colour_name(t.colour)).or_default().add(
-                t,
-                &indices,
-                &reconstruction,
-                &refs,
-            );
+            // The locators run once per frame; the episode's sums go to the whole and its colour.
+            let mut episode_loc = LocalisationSum::default();
+            episode_loc.add(t, &indices, &reconstruction, &refs);
+            recon_loc.merge(&episode_loc);
+            by_colour
+                .entry(colour_name(t.colour))
+                .or_default()
+                .merge(&episode_loc);
             truth_loc.add(t, &indices, &frames, &refs);
             // Negatives: template k on the frame farthest in time whose effector is out of the
             // search window's reach.

@@ -230,6 +230,17 @@ impl LocalisationSum {
         }
     }
 
+    /// Adds another sum's frames to this one (e.g. an episode's to a colour's and the whole's).
+    pub fn merge(&mut self, other: &LocalisationSum) {
+        self.frames += other.frames;
+        self.effector_found += other.effector_found;
+        self.effector_error += other.effector_error;
+        self.object_visible += other.object_visible;
+        self.object_found += other.object_found;
+        self.object_error += other.object_error;
+        self.object_true_error += other.object_true_error;
+    }
+
     pub fn finish(&self) -> Localisation {
         let mean = |sum: f64, n: usize| (n > 0).then(|| sum / n as f64);
         let share = |k: usize, n: usize| (n > 0).then(|| k as f64 / n as f64);
@@ -242,5 +253,45 @@ impl LocalisationSum {
             object_error_px: mean(self.object_error, self.object_found),
             object_true_error_px: mean(self.object_true_error, self.object_found),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sum(
+        frames: usize,
+        found: usize,
+        error: f64,
+        visible: usize,
+        objects: usize,
+    ) -> LocalisationSum {
+        LocalisationSum {
+            frames,
+            effector_found: found,
+            effector_error: error,
+            object_visible: visible,
+            object_found: objects,
+            object_error: 0.5 * objects as f64,
+            object_true_error: objects as f64,
+        }
+    }
+
+    #[test]
+    fn merged_sums_score_as_their_frames_together() {
+        let mut whole = sum(10, 8, 4.0, 6, 3);
+        whole.merge(&sum(30, 2, 6.0, 0, 0));
+        let l = whole.finish();
+        assert_eq!((l.frames, l.object_frames), (40, 6));
+        assert_eq!(l.effector_found, Some(10.0 / 40.0));
+        // The mean error is over the frames where the effector was found, across both parts.
+        assert_eq!(l.effector_error_px, Some(1.0));
+        assert_eq!(l.object_found, Some(0.5));
+        assert_eq!(l.object_error_px, Some(0.5));
+        assert_eq!(l.object_true_error_px, Some(1.0));
+        // Nothing found: no error to report, rather than 0 px.
+        let empty = sum(5, 0, 0.0, 0, 0).finish();
+        assert_eq!((empty.effector_error_px, empty.object_found), (None, None));
     }
 }
