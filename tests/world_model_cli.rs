@@ -310,6 +310,37 @@ fn train_world_models_and_run_the_demos() {
         on_wide(&ae_dir, &wm_wide, &p("wm_narrowed")),
         ExitCode::FAILURE
     );
+    // `--depth` above an `--init` checkpoint's appends identity blocks; fewer blocks, or
+    // another width, heads or patch, is refused (a new model's choice).
+    let deep = p("wm_raw_deep");
+    assert_eq!(
+        from_init(&ae_dir, "raw", &raw, &deep, &["--depth", "3"]),
+        ExitCode::SUCCESS
+    );
+    let deepened = WorldModel::load(Path::new(&deep), &Device::flex()).unwrap();
+    assert_eq!(deepened.config.dit.depth, 3);
+    for refused in [
+        ["--depth", "1"],
+        ["--hidden", "48"],
+        ["--heads", "4"],
+        ["--patch", "1"],
+    ] {
+        assert_eq!(
+            from_init(&ae_dir, "raw", &deep, &p("wm_raw_refused"), &refused),
+            ExitCode::FAILURE,
+            "{refused:?}"
+        );
+    }
+    assert_eq!(
+        from_init(
+            &ae_dir,
+            "raw",
+            &deep,
+            &p("wm_raw_same"),
+            &["--depth", "3", "--hidden", "32"]
+        ),
+        ExitCode::SUCCESS
+    );
     // Per-frame UniT features: `--init` splits the shared AdaLN weights into one copy per
     // generated latent frame (never merged back); a new model can start with them; `raw` has
     // no features to split.

@@ -77,14 +77,19 @@ pub struct WmArgs {
     /// Actions (and generated frames) per chunk.
     #[arg(long, default_value_t = 4)]
     horizon: usize,
-    #[arg(long, default_value_t = 192)]
-    hidden: usize,
-    #[arg(long, default_value_t = 6)]
-    depth: usize,
-    #[arg(long, default_value_t = 6)]
-    heads: usize,
-    #[arg(long, default_value_t = 2)]
-    patch: usize,
+    /// DiT width (a new model's; default 192).
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// DiT blocks (default 6). With `--init`, more than the checkpoint's deepens it: the new
+    /// blocks are appended as the identity (gates at zero) and trained from there.
+    #[arg(long)]
+    depth: Option<usize>,
+    /// Attention heads (a new model's; default 6).
+    #[arg(long)]
+    heads: Option<usize>,
+    /// Spatial patch size (a new model's; default 2).
+    #[arg(long)]
+    patch: Option<usize>,
     /// Default sampler steps stored in the checkpoint.
     #[arg(long, default_value_t = 8)]
     sampler_steps: usize,
@@ -817,10 +822,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 cond,
                 dit: DitConfig {
                     latent_channels: autoencoder.config.latent_channels,
-                    patch: args.patch,
-                    hidden: args.hidden,
-                    depth: args.depth,
-                    heads: args.heads,
+                    patch: args.patch.unwrap_or(2),
+                    hidden: args.hidden.unwrap_or(192),
+                    depth: args.depth.unwrap_or(6),
+                    heads: args.heads.unwrap_or(6),
                     mlp_ratio: 4,
                     context_dim,
                     frame_cond_dim,
@@ -1002,6 +1007,30 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         config.dit.latent_channels = ae_channels;
     }
+    // The DiT's shape is a new model's choice, but for its depth: an `--init` checkpoint
+    // `--depth` asks deeper than is deepened after loading.
+    for (flag, asked, has) in [
+        ("hidden", args.hidden, config.dit.hidden),
+        ("heads", args.heads, config.dit.heads),
+        ("patch", args.patch, config.dit.patch),
+    ] {
+        if let Some(asked) = asked.filter(|&a| a != has) {
+            bail!(
+                "--init {} has {flag} {has}, --{flag} {asked} cannot change it (a new model's choice)",
+                args.init.as_deref().unwrap_or(Path::new("")).display()
+            );
+        }
+    }
+    let source_depth = config.dit.depth;
+    if let Some(depth) = args.depth.filter(|&d| d != source_depth) {
+        if depth < source_depth {
+            bail!(
+                "--init {} has {source_depth} blocks, --depth {depth} cannot drop any (more deepens it)",
+                args.init.as_deref().unwrap_or(Path::new("")).display()
+            );
+        }
+        config.dit.depth = depth;
+    }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
     if splits_frame_embed {
         if config.unit_features.state {
@@ -1061,10 +1090,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     } else if let Some(dir) = &args.init {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         let widens = source_channels != config.dit.latent_channels;
-        if splits_frame_embed || widens {
+        let deepens = source_depth != config.dit.depth;
+        if splits_frame_embed || widens || deepens {
             model = DitConfig {
                 frame_cond_dim: unsplit_frame_cond_dim,
                 latent_channels: source_channels,
+                depth: source_depth,
                 ..config.dit.clone()
             }
             .init(&device);
@@ -1081,6 +1112,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             eprintln!(
                 "its latent input widened from {source_channels} to {} channels (the new ones start unread)",
                 config.dit.latent_channels
+            );
+        }
+        if deepens {
+            model = model.deepen(config.dit.depth)?;
+            eprintln!(
+                "deepened from {source_depth} to {} blocks (the new ones start as the identity)",
+                config.dit.depth
             );
         }
         if let Some((name, _)) = loaded

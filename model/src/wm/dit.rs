@@ -189,9 +189,10 @@ impl DitConfig {
         self.latent_channels * self.patch * self.patch
     }
 
-    pub fn init(&self, device: &Device) -> Dit {
+    /// A fresh block: its modulation at zero, so its gated branches start closed (AdaLN-Zero).
+    fn block(&self, device: &Device) -> DitBlock {
         let d = self.hidden;
-        let block = || DitBlock {
+        DitBlock {
             norm1: norm(d, device),
             attn: Attention::init(d, d, self.heads, device),
             norm_cross: (self.context_dim > 0).then(|| norm(d, device)),
@@ -199,7 +200,12 @@ impl DitConfig {
             norm2: norm(d, device),
             mlp: Mlp::new(d, d * self.mlp_ratio, d, device),
             modulation: zero_linear(d, 6 * d, device),
-        };
+        }
+    }
+
+    pub fn init(&self, device: &Device) -> Dit {
+        let d = self.hidden;
+        let block = || self.block(device);
         Dit {
             patch_in: LinearConfig::new(self.patch_dim(), d).init(device),
             context_in: self
@@ -390,6 +396,32 @@ impl Dit {
             )
         });
         self.config.latent_channels = latent_channels;
+        Ok(self)
+    }
+
+    /// The same network `depth` blocks deep, more than its own: the new blocks follow the old
+    /// ones and start as the identity (AdaLN-Zero's gates at zero, and the ungated
+    /// cross-attention's output projection zeroed), so it starts as the old network. The gates
+    /// still receive gradients, so each new block opens where it helps: a trained model grows
+    /// capacity without starting over (the identity start of progressive stacking).
+    pub fn deepen(mut self, depth: usize) -> Result<Dit, WmError> {
+        let old = self.config.depth;
+        if depth <= old {
+            return Err(WmError::invalid(
+                "deepened depth",
+                format!("more than the DiT's {old} blocks, got {depth}"),
+            ));
+        }
+        let device = self.patch_out.weight.device();
+        let d = self.config.hidden;
+        for _ in old..depth {
+            let mut block = self.config.block(&device);
+            if let Some(cross) = &mut block.cross {
+                cross.out = zero_linear(d, d, &device);
+            }
+            self.blocks.push(block);
+        }
+        self.config.depth = depth;
         Ok(self)
     }
 
@@ -640,6 +672,36 @@ mod tests {
         assert!(gap < 1e-5, "{gap}");
         assert_eq!(v.narrow(2, 4, 2).abs().max().into_scalar::<f32>(), 0.0);
         assert!(dit.widen_latent(4).is_err());
+    }
+
+    /// Deepened, the DiT predicts what it did (the new blocks are the identity, cross-attention
+    /// included), and a training step reaches the new blocks' gates.
+    #[test]
+    fn a_deepened_dit_starts_as_the_old_one_and_trains_its_new_blocks() {
+        let device = Device::flex().autodiff();
+        device.seed(4);
+        let tau = Tensor::<2>::from_floats([[1.0, 0.3, 0.3], [1.0, 0.8, 0.8]], &device);
+        let mut dit = tiny(6, 5).init(&device);
+        open_gates(&mut dit, &device);
+        let cond = DitCondition {
+            context: Some(Tensor::<3>::ones([2, 3, 6], &device)),
+            per_frame: Some(Tensor::<3>::ones([2, 3, 5], &device)),
+        };
+        let x = Tensor::<5>::random([2, 3, 4, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let before = dit.forward(x.clone(), tau.clone(), &cond);
+        let deep = dit.clone().deepen(5).unwrap();
+        assert_eq!((deep.config.depth, deep.blocks.len()), (5, 5));
+        let v = deep.forward(x.clone(), tau.clone(), &cond);
+        let gap = (v.clone() - before).abs().max().into_scalar::<f32>();
+        assert!(gap < 1e-6, "{gap}");
+        let grads = (v * x).sum().backward();
+        for block in &deep.blocks[2..] {
+            let g = block.modulation.weight.grad(&grads).unwrap();
+            let g = g.abs().max().into_scalar::<f32>();
+            assert!(g > 0.0, "no gradient on a new block's modulation");
+        }
+        let e = dit.deepen(2).unwrap_err().to_string();
+        assert!(e.contains("more than the DiT's 2 blocks"), "{e}");
     }
 
     /// Zeroed cross-attention outputs make the context irrelevant at the start, while a random
