@@ -12,7 +12,7 @@
 //! sample's noise level. The modulation and output layers start at zero (AdaLN-Zero): an
 //! untrained model predicts zero velocity.
 
-use burn::module::{Module, Param};
+use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -399,11 +399,13 @@ impl Dit {
         Ok(self)
     }
 
-    /// The same network `depth` blocks deep, more than its own: the new blocks follow the old
-    /// ones and start as the identity (AdaLN-Zero's gates at zero, and the ungated
-    /// cross-attention's output projection zeroed), so it starts as the old network. The gates
-    /// still receive gradients, so each new block opens where it helps: a trained model grows
-    /// capacity without starting over (the identity start of progressive stacking).
+    /// The same network `depth` blocks deep, more than its own. New block `j` is a copy of
+    /// trained block `j − depth₀` (modulo the old depth), the stack copied on top of itself as
+    /// progressive stacking grows a network, with its AdaLN-Zero gates and its ungated
+    /// cross-attention's output projection zeroed: the network starts as the old one, and each
+    /// new branch is already a trained function, so the gates' gradient has a consistent sign.
+    /// Fresh blocks would start as the identity too, but their gates hardly open: a fresh
+    /// branch's output is noise to the loss, and its weights learn nothing while its gate is 0.
     pub fn deepen(mut self, depth: usize) -> Result<Dit, WmError> {
         let old = self.config.depth;
         if depth <= old {
@@ -414,8 +416,27 @@ impl Dit {
         }
         let device = self.patch_out.weight.device();
         let d = self.config.hidden;
-        for _ in old..depth {
-            let mut block = self.config.block(&device);
+        // The modulation's outputs are (β₁, γ₁, g₁, β₂, γ₂, g₂), d each: the gates are 2 and 5.
+        let open: Vec<f32> = (0..6 * d)
+            .map(|i| if matches!(i / d, 2 | 5) { 0.0 } else { 1.0 })
+            .collect();
+        let open = Tensor::<1>::from_data(TensorData::new(open, [6 * d]), &device);
+        // A clone shares its parameters' ids, which the optimiser's state is keyed by.
+        struct FreshIds;
+        impl ModuleMapper for FreshIds {
+            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                Param::from_tensor(p.val().detach())
+            }
+        }
+        for j in old..depth {
+            let mut block = self.blocks[(j - old) % old].clone().map(&mut FreshIds);
+            let m = &mut block.modulation;
+            m.weight =
+                Param::from_tensor((m.weight.val() * open.clone().unsqueeze_dim::<2>(0)).detach());
+            m.bias = m
+                .bias
+                .take()
+                .map(|b| Param::from_tensor((b.val() * open.clone()).detach()));
             if let Some(cross) = &mut block.cross {
                 cross.out = zero_linear(d, d, &device);
             }
@@ -694,6 +715,13 @@ mod tests {
         let v = deep.forward(x.clone(), tau.clone(), &cond);
         let gap = (v.clone() - before).abs().max().into_scalar::<f32>();
         assert!(gap < 1e-6, "{gap}");
+        // New blocks are the old ones' copies, gates closed.
+        let w = |b: &DitBlock| b.attn.out.weight.val().into_data();
+        assert_eq!(w(&deep.blocks[2]), w(&deep.blocks[0]));
+        assert_eq!(w(&deep.blocks[4]), w(&deep.blocks[0]));
+        assert_eq!(w(&deep.blocks[3]), w(&deep.blocks[1]));
+        let id = |b: &DitBlock| b.attn.out.weight.id;
+        assert_ne!(id(&deep.blocks[2]), id(&deep.blocks[0]));
         let grads = (v * x).sum().backward();
         for block in &deep.blocks[2..] {
             let g = block.modulation.weight.grad(&grads).unwrap();
