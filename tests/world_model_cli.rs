@@ -716,6 +716,11 @@ fn train_world_models_and_run_the_demos() {
             // The locator is validated on the dataset's own frames.
             let on_truth = e["effector"]["on_truth"]["found"].as_f64().unwrap();
             assert!(on_truth > 0.9, "{e}");
+            // Where found, the locator on the dataset's frames is within a pixel of the path.
+            let found_error = e["effector"]["on_truth"]["found_error_px"]
+                .as_f64()
+                .unwrap();
+            assert!(found_error < 1.0, "{e}");
             assert_eq!(e["object_per_chunk"].as_array().unwrap().len(), 2);
         }
         std::fs::remove_file(&out).unwrap();

@@ -104,6 +104,10 @@ pub struct Tracking {
     pub found: f64,
     /// Per frame: the distance from the true path where found, [`MISSED_PX`] where not.
     pub error_px: Aggregate,
+    /// Mean distance (px) from the true path over the frames where found only: how exactly the
+    /// effector is drawn where it is drawn at all (`error_px` mostly counts the misses).
+    #[serde(default)]
+    pub found_error_px: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -247,6 +251,7 @@ struct TrackingSum {
     frames: usize,
     found: usize,
     error: Summary,
+    found_error: f64,
 }
 
 impl TrackingSum {
@@ -259,7 +264,9 @@ impl TrackingSum {
         match locate(frame, template).filter(|l| l.found) {
             Some(l) => {
                 self.found += 1;
-                self.error.add(l.error(truth.effector[t]).min(MISSED_PX));
+                let e = l.error(truth.effector[t]).min(MISSED_PX);
+                self.error.add(e);
+                self.found_error += e;
             }
             None => self.error.add(MISSED_PX),
         }
@@ -269,6 +276,7 @@ impl TrackingSum {
         Tracking {
             found: self.found as f64 / self.frames.max(1) as f64,
             error_px: self.error.aggregate(),
+            found_error_px: (self.found > 0).then(|| self.found_error / self.found as f64),
         }
     }
 }
@@ -613,13 +621,16 @@ fn print_summary(r: &EmbodimentReport) {
         s(&r.seed_distance_db),
         s(&r.seed_minus_swap_db)
     );
+    let px = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2} px"));
     if let Some(e) = &r.effector {
         eprintln!(
-            "    effector error: own {} px (found {:.1}%), swapped {} px (found {:.1}%), ratio {:.2}; locator on the dataset's frames {} px (found {:.1}%)",
+            "    effector error: own {} px (found {:.1}%, {} where found), swapped {} px (found {:.1}%, {} where found), ratio {:.2}; locator on the dataset's frames {} px (found {:.1}%)",
             s(&e.own.error_px),
             100.0 * e.own.found,
+            px(e.own.found_error_px),
             s(&e.swapped.error_px),
             100.0 * e.swapped.found,
+            px(e.swapped.found_error_px),
             e.own_over_swapped,
             s(&e.on_truth.error_px),
             100.0 * e.on_truth.found
