@@ -341,6 +341,45 @@ fn train_world_models_and_run_the_demos() {
         ),
         ExitCode::SUCCESS
     );
+    // `--time-shift` / `--sampler-shift` change an `--init` checkpoint's training times and
+    // sampler grid (left out, kept); a shift that is not a positive number is refused.
+    let shifted = p("wm_raw_shift1");
+    assert_eq!(
+        from_init(
+            &ae_dir,
+            "raw",
+            &deep,
+            &shifted,
+            &["--time-shift", "1", "--sampler-shift", "1.5"]
+        ),
+        ExitCode::SUCCESS
+    );
+    let config = WorldModel::load(Path::new(&shifted), &Device::flex())
+        .unwrap()
+        .config;
+    assert_eq!(
+        (config.train_times.shift(), config.sampler.shift),
+        (1.0, 1.5)
+    );
+    let kept = p("wm_raw_shift_kept");
+    assert_eq!(
+        from_init(&ae_dir, "raw", &shifted, &kept, &[]),
+        ExitCode::SUCCESS
+    );
+    let config = WorldModel::load(Path::new(&kept), &Device::flex())
+        .unwrap()
+        .config;
+    assert_eq!(
+        (config.train_times.shift(), config.sampler.shift),
+        (1.0, 1.5)
+    );
+    for refused in [&["--time-shift", "0"][..], &["--sampler-shift=-1"]] {
+        assert_eq!(
+            from_init(&ae_dir, "raw", &shifted, &p("wm_raw_shift_bad"), refused),
+            ExitCode::FAILURE,
+            "{refused:?}"
+        );
+    }
     // Per-frame UniT features: `--init` splits the shared AdaLN weights into one copy per
     // generated latent frame (never merged back); a new model can start with them; `raw` has
     // no features to split.

@@ -93,6 +93,15 @@ pub struct WmArgs {
     /// Default sampler steps stored in the checkpoint.
     #[arg(long, default_value_t = 8)]
     sampler_steps: usize,
+    /// Shift `s` of the training times towards noise (σ' = sσ / (1 + (s − 1)σ), SD3 / Cosmos;
+    /// 1 = the plain logit-normal). A new model's default is 3; with `--init`, left out, the
+    /// checkpoint's is kept.
+    #[arg(long)]
+    time_shift: Option<f64>,
+    /// Shift of the sampler's time grid stored in the checkpoint (as `--time-shift`: a new
+    /// model's default 3, `--init` keeps the checkpoint's when left out).
+    #[arg(long)]
+    sampler_shift: Option<f64>,
     #[arg(long, default_value_t = 250)]
     save_every: usize,
     #[arg(long, default_value_t = 25)]
@@ -884,6 +893,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         if let Some(v) = value {
             *field = v;
         }
+    }
+    if let Some(shift) = args.time_shift {
+        config.train_times = config.train_times.with_shift(shift);
+    }
+    if let Some(shift) = args.sampler_shift {
+        config.sampler.shift = shift;
     }
     if let Some(per_window) = args.action_noise_per_window {
         config.train_action_noise_per_window = per_window;

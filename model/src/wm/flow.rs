@@ -23,6 +23,22 @@ pub fn shift_tau(tau: f64, shift: f64) -> f64 {
 }
 
 impl TimeSampling {
+    /// The same distribution with another shift.
+    pub fn with_shift(self, shift: f64) -> TimeSampling {
+        match self {
+            TimeSampling::LogitNormal { mean, std, .. } => {
+                TimeSampling::LogitNormal { mean, std, shift }
+            }
+            TimeSampling::Uniform { .. } => TimeSampling::Uniform { shift },
+        }
+    }
+
+    pub fn shift(&self) -> f64 {
+        match *self {
+            TimeSampling::LogitNormal { shift, .. } | TimeSampling::Uniform { shift } => shift,
+        }
+    }
+
     /// One training time from a standard normal draw `n` and a uniform draw `u`.
     pub fn sample(&self, n: f64, u: f64) -> f64 {
         match *self {

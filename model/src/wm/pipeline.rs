@@ -257,6 +257,14 @@ impl WorldModel {
         if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
             return bad("train_readout_weight needs a DiT with a readout (readout_dim > 0)".into());
         }
+        for (name, shift) in [
+            ("train_times.shift", config.train_times.shift()),
+            ("sampler.shift", config.sampler.shift),
+        ] {
+            if !(shift.is_finite() && shift > 0.0) {
+                return bad(format!("{name} must be a finite number > 0, got {shift}"));
+            }
+        }
         if config.horizon == 0 || config.sampler.steps == 0 || config.max_chunks == 0 {
             return bad("horizon, sampler steps and max_chunks must be positive".into());
         }

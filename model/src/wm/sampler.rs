@@ -183,5 +183,18 @@ mod tests {
         assert!(ts.iter().all(|&t| (0.0..=1.0).contains(&t)));
         let mean = ts.iter().sum::<f64>() / ts.len() as f64;
         assert!(mean < 0.35, "shift 5 favours noisy times: mean τ {mean}");
+        let plain = TimeSampling::LogitNormal {
+            mean: 0.0,
+            std: 1.0,
+            shift: 5.0,
+        }
+        .with_shift(1.0);
+        assert_eq!(plain.shift(), 1.0);
+        let ts = plain.sample_batch(&mut r, 2000);
+        let mean = ts.iter().sum::<f64>() / ts.len() as f64;
+        assert!(
+            (mean - 0.5).abs() < 0.03,
+            "shift 1 is symmetric: mean τ {mean}"
+        );
     }
 }
