@@ -205,7 +205,6 @@ impl DitConfig {
 
     pub fn init(&self, device: &Device) -> Dit {
         let d = self.hidden;
-        let block = || self.block(device);
         Dit {
             patch_in: LinearConfig::new(self.patch_dim(), d).init(device),
             context_in: self
@@ -228,7 +227,7 @@ impl DitConfig {
                 LinearConfig::new(from, self.readout_dim).init(device)
             }),
             context_embed: (self.context_dim > 0).then(|| Mlp::new(self.context_dim, d, d, device)),
-            blocks: (0..self.depth).map(|_| block()).collect(),
+            blocks: (0..self.depth).map(|_| self.block(device)).collect(),
             norm_out: norm(d, device),
             modulation_out: zero_linear(d, 2 * d, device),
             patch_out: zero_linear(d, self.patch_dim(), device),
