@@ -354,25 +354,21 @@ fn train_world_models_and_run_the_demos() {
         ),
         ExitCode::SUCCESS
     );
-    let config = WorldModel::load(Path::new(&shifted), &Device::flex())
-        .unwrap()
-        .config;
-    assert_eq!(
-        (config.train_times.shift(), config.sampler.shift),
-        (1.0, 1.5)
-    );
     let kept = p("wm_raw_shift_kept");
     assert_eq!(
         from_init(&ae_dir, "raw", &shifted, &kept, &[]),
         ExitCode::SUCCESS
     );
-    let config = WorldModel::load(Path::new(&kept), &Device::flex())
-        .unwrap()
-        .config;
-    assert_eq!(
-        (config.train_times.shift(), config.sampler.shift),
-        (1.0, 1.5)
-    );
+    for d in [&shifted, &kept] {
+        let config = WorldModel::load(Path::new(d), &Device::flex())
+            .unwrap()
+            .config;
+        assert_eq!(
+            (config.train_times.shift(), config.sampler.shift),
+            (1.0, 1.5),
+            "{d}"
+        );
+    }
     for refused in [&["--time-shift", "0"][..], &["--sampler-shift=-1"]] {
         assert_eq!(
             from_init(&ae_dir, "raw", &shifted, &p("wm_raw_shift_bad"), refused),
