@@ -91,9 +91,15 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     assert_eq!(rows[1]["step"], 2);
     assert!(rows[1]["moving_psnr_db"].as_f64().unwrap() > 0.0);
     assert!(rows[1]["tabletop"]["effector_found"].as_f64().is_some());
-    // A finished run has nothing left to resume; another seed is refused.
+    // A finished run has nothing left to resume; another seed is refused, and so is a
+    // negative object weight.
     assert_eq!(train(&["--resume"]), ExitCode::FAILURE);
     assert_eq!(train(&["--resume", "--seed", "1"]), ExitCode::FAILURE);
+    assert_eq!(
+        train_to(&p("ae_bad_weight"), "1", &["--object-weight=-1"]),
+        ExitCode::FAILURE
+    );
+    assert!(!dir.path().join("ae_bad_weight").exists());
 
     // The decoder alone, from the checkpoint just trained: its encoder and latent scale stay
     // exactly as they were (world models read those latents), its decoder learns; stopped and
@@ -273,6 +279,25 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
         sum("object_frames"),
         section["reconstruction"]["object_frames"].as_u64().unwrap()
     );
+    // The moving and still rows split them by the task object's motion: both together are the
+    // whole, and the found fractions average to the whole's.
+    let by_motion = section["reconstruction_by_motion"].as_object().unwrap();
+    assert_eq!(
+        by_motion.keys().collect::<Vec<_>>(),
+        vec!["moving", "still"]
+    );
+    let part = |name: &str, key: &str| by_motion[name][key].as_u64().unwrap();
+    assert_eq!(part("moving", "frames") + part("still", "frames"), 18);
+    let whole = &section["reconstruction"];
+    assert_eq!(
+        part("moving", "object_frames") + part("still", "object_frames"),
+        whole["object_frames"].as_u64().unwrap()
+    );
+    let found = |l: &serde_json::Value| {
+        l["object_found"].as_f64().unwrap_or(0.0) * l["object_frames"].as_f64().unwrap()
+    };
+    let parts_found = found(&by_motion["moving"]) + found(&by_motion["still"]);
+    assert!((parts_found - found(whole)).abs() < 1e-9, "{by_motion:?}");
     assert!(
         by_colour.keys().all(|name| wmunit_data::tabletop::COLOURS
             .iter()

@@ -84,6 +84,12 @@ pub struct DatasetReport {
     /// object has each colour (`object_frames` counts that colour's visible frames).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reconstruction_by_colour: Option<BTreeMap<String, Localisation>>,
+    /// Benchmark datasets: the locators on the reconstructions of the frames where the task
+    /// object moves (`moving`: its true position more than `OBJECT_MOVING_PX` from the previous
+    /// or the next frame's) and where it is still, since a group of frames coded together smears
+    /// what moves within it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reconstruction_by_motion: Option<BTreeMap<String, Localisation>>,
     /// The same locators on the dataset's own frames (their own error).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub locators_on_truth: Option<Localisation>,
@@ -190,6 +196,17 @@ fn describe(s: &DatasetReport) -> String {
                 .collect();
             line += &format!("\n  task object found, by colour: {}", parts.join(", "));
         }
+        if let Some(by) = &s.reconstruction_by_motion {
+            let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.1}%", 100.0 * v));
+            let parts: Vec<String> = by
+                .iter()
+                .map(|(name, l)| format!("{name} {} of {}", pct(l.object_found), l.object_frames))
+                .collect();
+            line += &format!(
+                "\n  task object found, moving or still: {}",
+                parts.join(", ")
+            );
+        }
     }
     line
 }
@@ -216,6 +233,7 @@ fn evaluate_dataset(
     );
     let (mut recon_loc, mut truth_loc) = (LocalisationSum::default(), LocalisationSum::default());
     let mut by_colour: BTreeMap<String, LocalisationSum> = BTreeMap::new();
+    let (mut moving_loc, mut still_loc) = (LocalisationSum::default(), LocalisationSum::default());
     let (mut elsewhere_found, mut elsewhere_frames) = (0usize, 0usize);
     let mut coding = Summary::default();
     let (mut masked, mut pixels, mut frames_total) = (0usize, 0usize, 0usize);
@@ -268,9 +286,27 @@ fn evaluate_dataset(
             coding.add(p / len as f64);
             let indices: Vec<usize> = (0..len).collect();
             let refs: Vec<&Frame> = frames.iter().collect();
-            // The locators run once per frame; the episode's sums go to the whole and its colour.
+            // The locators run once per frame, on the moving and the still frames apart; the
+            // episode's sums go to the whole, its colour and its motion class.
+            let (moving_frames, still_frames): (Vec<usize>, Vec<usize>) =
+                indices.iter().partition(|&&k| object_moves(&t.object, k));
+            let pick = |ks: &[usize]| -> (Vec<Frame>, Vec<&Frame>) {
+                (
+                    ks.iter().map(|&k| reconstruction[k].clone()).collect(),
+                    ks.iter().map(|&k| &frames[k]).collect(),
+                )
+            };
             let mut episode_loc = LocalisationSum::default();
-            episode_loc.add(t, &indices, &reconstruction, &refs);
+            for (ks, sum) in [
+                (&moving_frames, &mut moving_loc),
+                (&still_frames, &mut still_loc),
+            ] {
+                let (recon, refs) = pick(ks);
+                let mut part = LocalisationSum::default();
+                part.add(t, ks, &recon, &refs);
+                sum.merge(&part);
+                episode_loc.merge(&part);
+            }
             recon_loc.merge(&episode_loc);
             by_colour
                 .entry(colour_name(t.colour))
@@ -326,12 +362,32 @@ fn evaluate_dataset(
                 .map(|(name, sum)| (name.clone(), sum.finish()))
                 .collect()
         }),
+        reconstruction_by_motion: tabletop.as_ref().map(|_| {
+            BTreeMap::from([
+                ("moving".to_string(), moving_loc.finish()),
+                ("still".to_string(), still_loc.finish()),
+            ])
+        }),
         locators_on_truth: tabletop.as_ref().map(|_| truth_loc.finish()),
         effector_found_elsewhere: (elsewhere_frames > 0)
             .then(|| elsewhere_found as f64 / elsewhere_frames as f64),
     };
     let first = first.ok_or_else(|| anyhow::anyhow!("{}: no episodes", path.display()))?;
     Ok((section, first))
+}
+
+/// How far (px) the task object's true position must move from the previous or the next
+/// frame's for frame `k` to count as one where it moves.
+pub const OBJECT_MOVING_PX: f64 = 0.1;
+
+/// Whether the task object moves at frame `k` of its true path `path`.
+fn object_moves(path: &[(f64, f64)], k: usize) -> bool {
+    let step = |a: usize, b: usize| {
+        let ((x, y), (u, v)) = (path[a], path[b]);
+        (u - x).hypot(v - y)
+    };
+    (k > 0 && step(k - 1, k) > OBJECT_MOVING_PX)
+        || (k + 1 < path.len() && step(k, k + 1) > OBJECT_MOVING_PX)
 }
 
 /// The benchmark's name for a paint (`COLOURS`), or its RGB when it is none of them.
@@ -378,4 +434,26 @@ fn write_picture(path: &Path, rows: &[(Vec<Frame>, Vec<Frame>)]) -> anyhow::Resu
     canvas
         .save(path)
         .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_object_moves_at_the_frames_on_either_side_of_a_step() {
+        // Still, then one step of 0.5 px between frames 2 and 3, then still.
+        let path = [
+            (10.0, 10.0),
+            (10.0, 10.0),
+            (10.0, 10.0),
+            (10.5, 10.0),
+            (10.5, 10.0),
+        ];
+        let moves: Vec<bool> = (0..path.len()).map(|k| object_moves(&path, k)).collect();
+        assert_eq!(moves, vec![false, false, true, true, false]);
+        // A drift below the threshold is still.
+        let slow = [(0.0, 0.0), (0.05, 0.0), (0.1, 0.0)];
+        assert!((0..3).all(|k| !object_moves(&slow, k)));
+    }
 }

@@ -308,6 +308,7 @@ fn in_world_model(
 ) -> anyhow::Result<Vec<Outcome>> {
     let group = generator.max_sessions().clamp(1, 8);
     let mut out = Vec::with_capacity(starts.len());
+    let t = std::time::Instant::now();
     for batch in starts.chunks(group) {
         let mut policies = batch
             .iter()
@@ -357,6 +358,13 @@ fn in_world_model(
                 frames: kept,
             });
         }
+        // A policy's episodes take minutes in the world model: say how far it is.
+        eprintln!(
+            "{name}: {}/{} episodes rolled out in the world model ({:.0} s)",
+            out.len(),
+            starts.len(),
+            t.elapsed().as_secs_f64()
+        );
     }
     Ok(out)
 }

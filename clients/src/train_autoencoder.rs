@@ -3,7 +3,8 @@
 //! quarter as many lone frames (how a conditioning frame is coded); `--init` starts from another
 //! autoencoder's layers, e.g. a trained per-frame one, and with `--decoder-only true` trains
 //! only its decoder, the encoder and latent scale kept bit for bit. `--moving-weight` weighs the
-//! loss up on the pixels of the effector and the objects (exact masks on benchmark datasets). Every
+//! loss up on the pixels of the effector and the objects (exact masks on benchmark datasets), and
+//! `--object-weight` the objects' apart from the effector's. Every
 //! checkpoint is evaluated on held-out episodes — PSNR/SSIM, the moving-region PSNR, and on
 //! benchmark datasets where the effector and the task object are found in the reconstructions
 //! — and the row appended to `training_eval.jsonl`; `--resume` continues exactly (weights,
@@ -25,6 +26,7 @@ use crate::tabletop_truth::{EpisodeTruth, Localisation, LocalisationSum, Tableto
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
 use wmunit_data::stream::MakeSamples;
+use wmunit_data::tabletop::FrameMasks;
 use wmunit_data::{DataError, LeRobotDataset, LoadedEpisode, Stream, StreamConfig};
 use wmunit_metrics::region::{self, Mask};
 use wmunit_metrics::ssim::SsimVariant;
@@ -79,10 +81,16 @@ pub struct AutoencoderArgs {
     #[arg(long, default_value_t = 1)]
     mid_blocks: usize,
     /// Extra loss weight on the pixels of the effector and the objects: a pixel there weighs
-    /// `1 + this`. Benchmark datasets have exact masks; elsewhere the pixels differing from
+    /// `1 + this` (the objects' see `--object-weight`). Benchmark datasets have exact masks; elsewhere the pixels differing from
     /// their episode's per-pixel temporal median by more than 24 levels count.
     #[arg(long, default_value_t = 0.0)]
     moving_weight: f64,
+    /// Extra loss weight on the objects' pixels, apart from the effector's (which keep
+    /// `--moving-weight`; a pixel the agent covers is the agent's). Default: `--moving-weight`.
+    /// Only benchmark datasets tell the two apart; elsewhere every moving pixel gets
+    /// `--moving-weight`.
+    #[arg(long)]
+    object_weight: Option<f64>,
     /// Start from this autoencoder's weights (its channels; new temporal layers start as a mean
     /// over the group and a copy to each frame).
     #[arg(long)]
@@ -256,10 +264,40 @@ fn evaluate(
     })
 }
 
+/// The extra loss weights of the moving pixels: a pixel weighs 1 + `effector` where the agent is,
+/// 1 + `objects` on an object the agent does not cover, 1 elsewhere.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ExtraWeights {
+    effector: f32,
+    objects: f32,
+}
+
+impl ExtraWeights {
+    fn of(args: &AutoencoderArgs) -> anyhow::Result<ExtraWeights> {
+        let objects = args.object_weight.unwrap_or(args.moving_weight);
+        for (flag, w) in [
+            ("--moving-weight", args.moving_weight),
+            ("--object-weight", objects),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                bail!("{flag} must be a finite number ≥ 0, got {w}");
+            }
+        }
+        Ok(ExtraWeights {
+            effector: args.moving_weight as f32,
+            objects: objects as f32,
+        })
+    }
+
+    fn any(&self) -> bool {
+        self.effector > 0.0 || self.objects > 0.0
+    }
+}
+
 /// Where an episode's moving pixels are, for the loss weights.
 enum MovingPixels {
-    /// The benchmark's exact masks (effector and objects), one per frame.
-    Exact(Vec<Mask>),
+    /// The benchmark's exact masks (effector and objects apart), one per frame.
+    Exact(Vec<FrameMasks>),
     /// The episode's per-pixel temporal median: a pixel moves where it differs by more than
     /// `region::MOVING_THRESHOLD` levels.
     Median(Frame),
@@ -268,53 +306,54 @@ enum MovingPixels {
 impl MovingPixels {
     fn of(episode: &LoadedEpisode, tabletop: Option<&Tabletop>) -> anyhow::Result<MovingPixels> {
         Ok(match tabletop {
-            Some(t) => {
-                let truth = t.truth(episode.episode.index, &episode.episode.state)?;
-                MovingPixels::Exact((0..episode.len()).map(|i| truth.moving_mask(i)).collect())
-            }
+            Some(t) => MovingPixels::Exact(
+                t.truth(episode.episode.index, &episode.episode.state)?
+                    .masks,
+            ),
             None => MovingPixels::Median(region::temporal_median(&episode.frames)),
         })
     }
 
-    fn moving(&self, frame: &Frame, index: usize, pixel: usize) -> bool {
+    /// Frame `index`'s loss weight per pixel (row-major).
+    fn weights(&self, frame: &Frame, index: usize, extra: ExtraWeights) -> Vec<f32> {
         match self {
-            MovingPixels::Exact(masks) => masks[index].bits[pixel],
-            MovingPixels::Median(median) => {
-                let (p, q) = (
-                    &frame.as_raw()[3 * pixel..][..3],
-                    &median.as_raw()[3 * pixel..][..3],
-                );
-                (0..3).any(|c| p[c].abs_diff(q[c]) > region::MOVING_THRESHOLD)
+            MovingPixels::Exact(masks) => {
+                let m = &masks[index];
+                m.effector
+                    .iter()
+                    .zip(&m.objects)
+                    .map(|(&effector, &object)| match (effector, object) {
+                        (true, _) => 1.0 + extra.effector,
+                        (false, true) => 1.0 + extra.objects,
+                        (false, false) => 1.0,
+                    })
+                    .collect()
             }
+            MovingPixels::Median(median) => frame
+                .as_raw()
+                .chunks_exact(3)
+                .zip(median.as_raw().chunks_exact(3))
+                .map(|(p, q)| {
+                    let moving = (0..3).any(|c| p[c].abs_diff(q[c]) > region::MOVING_THRESHOLD);
+                    if moving { 1.0 + extra.effector } else { 1.0 }
+                })
+                .collect(),
         }
     }
-
-    /// Frame `index`'s moving pixels.
-    fn mask(&self, frame: &Frame, index: usize) -> Vec<bool> {
-        let n = (frame.width() * frame.height()) as usize;
-        (0..n).map(|p| self.moving(frame, index, p)).collect()
-    }
 }
 
-/// One training sample: `g` consecutive frames of an episode and, with `--moving-weight`, each
-/// frame's moving pixels.
+/// One training sample: `g` consecutive frames of an episode and, with extra weights on the
+/// moving pixels, each frame's per-pixel loss weights.
 struct Clip {
     frames: Vec<Frame>,
-    moving: Option<Vec<Vec<bool>>>,
+    weights: Option<Vec<Vec<f32>>>,
 }
 
-/// The loss weights of frames with these moving-pixel masks: 1 + `extra` on the moving pixels,
-/// 1 elsewhere, as `[N, 1, H, W]`.
-fn moving_weights(masks: &[&[bool]], (w, h): (u32, u32), extra: f32, device: &Device) -> Tensor<4> {
-    let mut v = Vec::with_capacity(masks.len() * (w * h) as usize);
-    for m in masks {
-        v.extend(
-            m.iter()
-                .map(|&moving| if moving { 1.0 + extra } else { 1.0 }),
-        );
-    }
+/// Per-pixel loss weights of frames (one row-major slice each) as `[N, 1, H, W]`.
+fn weight_tensor(weights: &[&[f32]], (w, h): (u32, u32), device: &Device) -> Tensor<4> {
+    let v: Vec<f32> = weights.iter().flat_map(|m| m.iter().copied()).collect();
     Tensor::from_data(
-        TensorData::new(v, [masks.len(), 1, h as usize, w as usize]),
+        TensorData::new(v, [weights.len(), 1, h as usize, w as usize]),
         device,
     )
 }
@@ -328,7 +367,7 @@ fn clip_maker(
     refs: Vec<(usize, usize)>,
     g: usize,
     size: (u32, u32),
-    weighted: bool,
+    extra: ExtraWeights,
 ) -> Result<Arc<MakeSamples<Clip>>, DataError> {
     let keys = datasets
         .iter()
@@ -348,7 +387,7 @@ fn clip_maker(
                 f.dimensions()
             )));
         }
-        let moving = if weighted {
+        let moving = if extra.any() {
             let m = MovingPixels::of(&ep, tabletops[d].as_deref())
                 .map_err(|err| DataError::invalid(format!("{err:#}")))?;
             Some(m)
@@ -369,9 +408,9 @@ fn clip_maker(
                 }
                 Ok(Clip {
                     frames: ep.frames[range.clone()].to_vec(),
-                    moving: moving
+                    weights: moving
                         .as_ref()
-                        .map(|m| range.map(|t| m.mask(&ep.frames[t], t)).collect()),
+                        .map(|m| range.map(|t| m.weights(&ep.frames[t], t, extra)).collect()),
                 })
             })
             .collect()
@@ -382,6 +421,7 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
     if args.batch == 0 || args.steps == 0 {
         bail!("--batch and --steps must be positive");
     }
+    let extra = ExtraWeights::of(&args)?;
     // Training episodes are streamed; the held-out ones (the last 5% of each dataset, at most
     // MAX_HELDOUT of them evaluated) are loaded once.
     let mut datasets = Vec::new();
@@ -548,14 +588,7 @@ pub fn run(args: AutoencoderArgs) -> anyhow::Result<()> {
         workers: args.loader.loader_workers,
         prefetch: args.loader.prefetch,
     };
-    let make = clip_maker(
-        datasets,
-        tabletops.clone(),
-        refs,
-        g,
-        size,
-        args.moving_weight > 0.0,
-    )?;
+    let make = clip_maker(datasets, tabletops.clone(), refs, g, size, extra)?;
     let start = resume_at.as_ref().map_or(0, |r| r.step);
     let clips = Stream::new(counts, stream_config, (start * args.batch) as u64, make)?;
     // 256 held-out frames: every other group of `T` (every 4th frame for a per-frame model),
@@ -649,15 +682,13 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             .map(|_| self.clips.next_sample())
             .collect::<Result<_, _>>()?;
         let frames: Vec<&Frame> = batch.iter().flat_map(|c| &c.frames).collect();
-        let masks: Vec<&[bool]> = batch
+        let masks: Vec<&[f32]> = batch
             .iter()
-            .filter_map(|c| c.moving.as_ref())
+            .filter_map(|c| c.weights.as_ref())
             .flat_map(|m| m.iter().map(Vec::as_slice))
             .collect();
-        let weights = |masks: &[&[bool]]| {
-            (!masks.is_empty())
-                .then(|| moving_weights(masks, self.size, args.moving_weight as f32, device))
-        };
+        let weights =
+            |masks: &[&[f32]]| (!masks.is_empty()).then(|| weight_tensor(masks, self.size, device));
         // With `--decoder-only` the encoder's parameters are not tracked, so they get no
         // gradient and AdamW (weight decay included) leaves them as they are.
         let frozen;
@@ -675,7 +706,7 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
         if g > 1 {
             let count = args.batch.div_ceil(4);
             let lone: Vec<&Frame> = frames.iter().step_by(g).take(count).copied().collect();
-            let lone_masks: Vec<&[bool]> = masks.iter().step_by(g).take(count).copied().collect();
+            let lone_masks: Vec<&[f32]> = masks.iter().step_by(g).take(count).copied().collect();
             loss = loss
                 + model.single_frame_loss(frames_to_tensor(&lone, device), weights(&lone_masks));
         }
@@ -743,5 +774,34 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             &out.join("report.json"),
             serde_json::to_string_pretty(&report)?.as_bytes(),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_effector_and_the_objects_get_their_own_weights() {
+        // Four pixels: the agent over an object, the agent alone, an object alone, the table.
+        let masks = FrameMasks {
+            effector: vec![true, true, false, false],
+            objects: vec![true, false, true, false],
+            without_agent: vec![0; 12],
+        };
+        let frame = Frame::from_raw(2, 2, vec![0; 12]).unwrap();
+        let extra = ExtraWeights {
+            effector: 4.0,
+            objects: 9.0,
+        };
+        let w = MovingPixels::Exact(vec![masks]).weights(&frame, 0, extra);
+        assert_eq!(w, vec![5.0, 5.0, 10.0, 1.0]);
+        // Without exact masks, a moving pixel is the effector's weight whatever it shows.
+        let median = Frame::from_raw(2, 2, vec![100; 12]).unwrap();
+        let mut raw = vec![100u8; 12];
+        raw[3..6].copy_from_slice(&[200, 100, 100]);
+        let frame = Frame::from_raw(2, 2, raw).unwrap();
+        let w = MovingPixels::Median(median).weights(&frame, 0, extra);
+        assert_eq!(w, vec![1.0, 5.0, 1.0, 1.0]);
     }
 }
