@@ -189,26 +189,24 @@ fn describe(s: &DatasetReport) -> String {
                 .unwrap_or_default()
         );
         if let Some(by) = &s.reconstruction_by_colour {
-            let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v));
-            let parts: Vec<String> = by
-                .iter()
-                .map(|(name, l)| format!("{name} {} of {}", pct(l.object_found), l.object_frames))
-                .collect();
-            line += &format!("\n  task object found, by colour: {}", parts.join(", "));
+            line += &objects_found("by colour", by, 0);
         }
         if let Some(by) = &s.reconstruction_by_motion {
-            let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.1}%", 100.0 * v));
-            let parts: Vec<String> = by
-                .iter()
-                .map(|(name, l)| format!("{name} {} of {}", pct(l.object_found), l.object_frames))
-                .collect();
-            line += &format!(
-                "\n  task object found, moving or still: {}",
-                parts.join(", ")
-            );
+            line += &objects_found("moving or still", by, 1);
         }
     }
     line
+}
+
+/// A report line of the task object found in each part of the frames (`decimals` in the
+/// percentages).
+fn objects_found(parts: &str, by: &BTreeMap<String, Localisation>, decimals: usize) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.decimals$}%", 100.0 * v));
+    let each: Vec<String> = by
+        .iter()
+        .map(|(name, l)| format!("{name} {} of {}", pct(l.object_found), l.object_frames))
+        .collect();
+    format!("\n  task object found, {parts}: {}", each.join(", "))
 }
 
 fn evaluate_dataset(

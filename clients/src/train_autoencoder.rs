@@ -81,8 +81,9 @@ pub struct AutoencoderArgs {
     #[arg(long, default_value_t = 1)]
     mid_blocks: usize,
     /// Extra loss weight on the pixels of the effector and the objects: a pixel there weighs
-    /// `1 + this` (the objects' see `--object-weight`). Benchmark datasets have exact masks; elsewhere the pixels differing from
-    /// their episode's per-pixel temporal median by more than 24 levels count.
+    /// `1 + this` (the objects' see `--object-weight`). Benchmark datasets have exact masks;
+    /// elsewhere the pixels differing from their episode's per-pixel temporal median by more
+    /// than 24 levels count.
     #[arg(long, default_value_t = 0.0)]
     moving_weight: f64,
     /// Extra loss weight on the objects' pixels, apart from the effector's (which keep
@@ -329,15 +330,15 @@ impl MovingPixels {
                     })
                     .collect()
             }
-            MovingPixels::Median(median) => frame
-                .as_raw()
-                .chunks_exact(3)
-                .zip(median.as_raw().chunks_exact(3))
-                .map(|(p, q)| {
-                    let moving = (0..3).any(|c| p[c].abs_diff(q[c]) > region::MOVING_THRESHOLD);
-                    if moving { 1.0 + extra.effector } else { 1.0 }
-                })
-                .collect(),
+            MovingPixels::Median(median) => region::moving_masks(
+                std::slice::from_ref(frame),
+                median,
+                region::MOVING_THRESHOLD,
+            )[0]
+            .bits
+            .iter()
+            .map(|&moving| if moving { 1.0 + extra.effector } else { 1.0 })
+            .collect(),
         }
     }
 }
@@ -682,13 +683,14 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             .map(|_| self.clips.next_sample())
             .collect::<Result<_, _>>()?;
         let frames: Vec<&Frame> = batch.iter().flat_map(|c| &c.frames).collect();
-        let masks: Vec<&[f32]> = batch
+        let pixel_weights: Vec<&[f32]> = batch
             .iter()
             .filter_map(|c| c.weights.as_ref())
             .flat_map(|m| m.iter().map(Vec::as_slice))
             .collect();
-        let weights =
-            |masks: &[&[f32]]| (!masks.is_empty()).then(|| weight_tensor(masks, self.size, device));
+        let weights = |per_frame: &[&[f32]]| {
+            (!per_frame.is_empty()).then(|| weight_tensor(per_frame, self.size, device))
+        };
         // With `--decoder-only` the encoder's parameters are not tracked, so they get no
         // gradient and AdamW (weight decay included) leaves them as they are.
         let frozen;
@@ -702,13 +704,18 @@ impl Task<Autoencoder> for AutoencoderTask<'_> {
             model
         };
         let mut loss =
-            model.reconstruction_loss(frames_to_tensor(&frames, device), weights(&masks));
+            model.reconstruction_loss(frames_to_tensor(&frames, device), weights(&pixel_weights));
         if g > 1 {
             let count = args.batch.div_ceil(4);
             let lone: Vec<&Frame> = frames.iter().step_by(g).take(count).copied().collect();
-            let lone_masks: Vec<&[f32]> = masks.iter().step_by(g).take(count).copied().collect();
+            let lone_weights: Vec<&[f32]> = pixel_weights
+                .iter()
+                .step_by(g)
+                .take(count)
+                .copied()
+                .collect();
             loss = loss
-                + model.single_frame_loss(frames_to_tensor(&lone, device), weights(&lone_masks));
+                + model.single_frame_loss(frames_to_tensor(&lone, device), weights(&lone_weights));
         }
         let value = f64::from(loss.clone().into_scalar::<f32>());
         Ok(Gradients {
