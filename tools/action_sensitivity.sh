@@ -14,6 +14,13 @@ set -euo pipefail
 B=${WMUNIT:-wmunit}
 CK=$1; DATA=$2; OUT=$3; N=${4:-8}; CHUNKS=${5:-6}; OFFSET=${6:-20}
 PORT=${PORT:-50131}
+# One file per episode is what `rollout --obs/--actions` take here: LeRobot v2.x. A v3.0 dataset
+# (the default of `data gen`) packs episodes into shared files; regenerate it with --version v2.1.
+if [ ! -d "$DATA/videos/chunk-000" ]; then
+  echo "$DATA: expected a LeRobot v2.x dataset (videos/chunk-000/<camera>/episode_*.mp4);" \
+    "a v3.0 one can be written as v2.1 with \`wmunit data gen ... --version v2.1\`" >&2
+  exit 2
+fi
 video_dir=$(find "$DATA/videos/chunk-000" -mindepth 1 -maxdepth 1 -type d | head -1)
 embodiment=$(sed -n 's/.*"robot_type": *"\([^"]*\)".*/\1/p' "$DATA/meta/info.json")
 rm -rf "$OUT"; mkdir -p "$OUT/own0" "$OUT/own1" "$OUT/other"

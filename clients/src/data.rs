@@ -14,7 +14,7 @@ use wmunit_data::tabletop::{
 
 #[derive(Subcommand)]
 pub enum DataCommand {
-    /// Generate a tabletop benchmark dataset (LeRobot v2 format).
+    /// Generate a tabletop benchmark dataset (LeRobot v3.0 by default, or v2.1 / v2.0 with `--version`).
     Gen(GenArgs),
     /// Summarise a LeRobot dataset: features, episodes, tasks, statistics.
     Inspect(InspectArgs),

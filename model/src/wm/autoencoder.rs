@@ -21,7 +21,7 @@ use std::path::Path;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
-use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::store::{ModuleSnapshot, PathFilter, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
@@ -568,8 +568,10 @@ impl Autoencoder {
     }
 
     /// A new model of `config` whose shared layers (everything but `time_down`/`time_up`) come
-    /// from the checkpoint in `dir`, e.g. a `T > 1` autoencoder started from a per-frame one. The
-    /// checkpoint's channels must equal `config`'s.
+    /// from the checkpoint in `dir`, e.g. a `T > 1` autoencoder started from a per-frame one, or
+    /// one of another `T` (its temporal layers, of another shape, are left at their start: the
+    /// mean over the group and the copy to every frame). With the same `T` they are loaded too.
+    /// The checkpoint's channels must equal `config`'s.
     pub fn load_trunk(
         dir: &Path,
         config: &AutoencoderConfig,
@@ -600,10 +602,15 @@ impl Autoencoder {
             )));
         }
         let mut model = config.init(device);
+        let mut store =
+            SafetensorsStore::from_file(dir.join("model.safetensors")).allow_partial(true);
+        if source.config.temporal_factor != config.temporal_factor {
+            store = store.filter(PathFilter::new().with_predicate(|path, _| {
+                !path.contains("time_down") && !path.contains("time_up")
+            }));
+        }
         let result = model
-            .load_from(
-                &mut SafetensorsStore::from_file(dir.join("model.safetensors")).allow_partial(true),
-            )
+            .load_from(&mut store)
             .map_err(|e| err(e.to_string()))?;
         let foreign = result
             .missing
@@ -785,7 +792,22 @@ mod tests {
         other.channels = vec![8, 16, 16];
         let e = Autoencoder::load_trunk(&dir, &other, &device).unwrap_err();
         assert!(e.to_string().contains("channels"), "{e}");
+        // A T = 2 model from this T = 4 one: the trunk is loaded (a lone frame codes as the
+        // per-frame model started from the same checkpoint does), the temporal layers, of
+        // another shape, start as the mean and the copy.
+        ae.save(&dir).unwrap();
+        let two = Autoencoder::load_trunk(&dir, &small(2), &device).unwrap();
+        let one = Autoencoder::load_trunk(&dir, &small(1), &device).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
+        let first = video.clone().narrow(1, 0, 1);
+        assert!(max_abs(two.encode(first.clone()), one.encode(first.clone())) < 1e-5);
+        assert!(
+            max_abs(
+                two.encode(first.clone()),
+                small(2).init(&device).encode(first)
+            ) > 1e-3
+        );
+        assert_eq!(two.encode(video.narrow(1, 0, 5)).dims(), [2, 3, 4, 4, 4]);
     }
 
     #[test]
