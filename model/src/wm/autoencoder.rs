@@ -132,6 +132,11 @@ impl AutoencoderConfig {
     }
 }
 
+/// Whether a parameter path is in the temporal layers, whose shapes depend on the grouping.
+fn is_temporal(path: &str) -> bool {
+    path.contains("time_down") || path.contains("time_up")
+}
+
 fn conv3(i: usize, o: usize, stride: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([i, o], [3, 3])
         .with_stride([stride, stride])
@@ -605,9 +610,7 @@ impl Autoencoder {
         let mut store =
             SafetensorsStore::from_file(dir.join("model.safetensors")).allow_partial(true);
         if source.config.temporal_factor != config.temporal_factor {
-            store = store.filter(PathFilter::new().with_predicate(|path, _| {
-                !path.contains("time_down") && !path.contains("time_up")
-            }));
+            store = store.filter(PathFilter::new().with_predicate(|path, _| !is_temporal(path)));
         }
         let result = model
             .load_from(&mut store)
@@ -617,7 +620,7 @@ impl Autoencoder {
             .iter()
             .map(|(path, _)| path)
             .chain(&result.unused)
-            .find(|p| !p.contains("time_down") && !p.contains("time_up"));
+            .find(|p| !is_temporal(p));
         if let Some(p) = foreign {
             return Err(err(format!("weights do not fit: {p}")));
         }
