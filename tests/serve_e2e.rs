@@ -542,11 +542,8 @@ fn wmunit_rollout_writes_the_video() {
     s.shutdown();
 }
 
-#[test]
-fn wmunit_eval_scores_rollouts_from_the_server() {
-    let s = TestServer::start(config(4, 4));
-    let dir = s.dir.path();
-    let data = dir.join("humanoid");
+/// Two 32×32 humanoid episodes (seed 0) written by `wmunit data gen` into `data`.
+fn gen_humanoid(data: &std::path::Path) {
     let gen_args = [
         "wmunit",
         "data",
@@ -566,6 +563,71 @@ fn wmunit_eval_scores_rollouts_from_the_server() {
         wmunit_cli::main_with_args(gen_args),
         std::process::ExitCode::SUCCESS
     );
+}
+
+/// `--obs` and `--actions` given a LeRobot dataset directory (v3.0, episodes in shared files)
+/// take the episodes asked for: frame 0 of the output is episode 1's first frame.
+#[test]
+fn wmunit_rollout_reads_a_dataset_directory() {
+    let s = TestServer::start(config(4, 4));
+    let dir = s.dir.path();
+    let data = dir.join("humanoid");
+    gen_humanoid(&data);
+    let run = |out: &str, episode: &str| {
+        let data = data.to_str().unwrap();
+        let out = dir.join(out).display().to_string();
+        let args = [
+            "wmunit",
+            "rollout",
+            "--server",
+            &s.url,
+            "--obs",
+            data,
+            "--obs-episode",
+            "1",
+            "--actions",
+            data,
+            "--episode",
+            episode,
+            "--embodiment",
+            "humanoid",
+            "--steps",
+            "1",
+            "--chunks",
+            "1",
+            "--out",
+            &out,
+        ];
+        wmunit_cli::main_with_args(args)
+    };
+    assert_eq!(run("frames", "0"), std::process::ExitCode::SUCCESS);
+    let got = wmunit_video::read_video(&dir.join("frames")).unwrap();
+    assert_eq!(got.len(), 5);
+    let ds = wmunit_data::LeRobotDataset::open(&data).unwrap();
+    let first = ds
+        .frames(&ds.episode(1).unwrap(), &ds.first_video_key().unwrap())
+        .unwrap();
+    assert_eq!(
+        got.frames()[0],
+        first[0],
+        "frame 0 is episode 1's first frame"
+    );
+    let other = ds
+        .frames(&ds.episode(0).unwrap(), &ds.first_video_key().unwrap())
+        .unwrap();
+    assert_ne!(got.frames()[0], other[0]);
+    // An episode the dataset does not hold: an error, no output.
+    assert_ne!(run("missing", "7"), std::process::ExitCode::SUCCESS);
+    assert!(!dir.join("missing").exists());
+    s.shutdown();
+}
+
+#[test]
+fn wmunit_eval_scores_rollouts_from_the_server() {
+    let s = TestServer::start(config(4, 4));
+    let dir = s.dir.path();
+    let data = dir.join("humanoid");
+    gen_humanoid(&data);
     let report = dir.join("report.json");
     let keep = dir.join("videos");
     let args = [

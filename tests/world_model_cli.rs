@@ -825,6 +825,27 @@ fn train_world_models_and_run_the_demos() {
     ]
     .concat();
     assert_eq!(run(&wm4_args), ExitCode::SUCCESS);
+    // `--init` a per-frame `raw` model onto it: its action condition is regrouped from 1 to 4
+    // actions per latent frame; a `unit` model's condition cannot move, refused.
+    let regrouped = p("wm_raw_regrouped");
+    assert_eq!(
+        from_init(&ae4, "raw", &raw, &regrouped, &[]),
+        ExitCode::SUCCESS
+    );
+    let moved = WorldModel::load(Path::new(&regrouped), &Device::flex()).unwrap();
+    assert_eq!(
+        moved.config.dit.frame_cond_dim,
+        5 * wmunit_data::UNIFIED_DIM
+    );
+    assert_eq!(
+        from_init(&ae4, "unit", &unit, &p("wm_unit_refused"), &[]),
+        ExitCode::FAILURE
+    );
+    assert!(
+        !Path::new(&p("wm_unit_refused"))
+            .join("config.json")
+            .exists()
+    );
     // Every context a group latent (the 4 frames ending at the context frame), and rollouts
     // (the periodic evaluation's) continuing from the last generated latent.
     let wm4_grouped = p("wm_raw4_grouped");

@@ -10,18 +10,11 @@
 #   e.g. tools/action_sensitivity.sh weights/wm-unit-tabletop data/test_humanoid sens_unit
 #
 # WMUNIT names the binary (default: `wmunit` on PATH); the dataset's embodiment is its robot_type.
+# The dataset may be LeRobot v2.x or v3.0: `rollout` reads episodes from the directory.
 set -euo pipefail
 B=${WMUNIT:-wmunit}
 CK=$1; DATA=$2; OUT=$3; N=${4:-8}; CHUNKS=${5:-6}; OFFSET=${6:-20}
 PORT=${PORT:-50131}
-# One file per episode is what `rollout --obs/--actions` take here: LeRobot v2.x. A v3.0 dataset
-# (the default of `data gen`) packs episodes into shared files; regenerate it with --version v2.1.
-if [ ! -d "$DATA/videos/chunk-000" ]; then
-  echo "$DATA: expected a LeRobot v2.x dataset (videos/chunk-000/<camera>/episode_*.mp4);" \
-    "a v3.0 one can be written as v2.1 with \`wmunit data gen ... --version v2.1\`" >&2
-  exit 2
-fi
-video_dir=$(find "$DATA/videos/chunk-000" -mindepth 1 -maxdepth 1 -type d | head -1)
 embodiment=$(sed -n 's/.*"robot_type": *"\([^"]*\)".*/\1/p' "$DATA/meta/info.json")
 rm -rf "$OUT"; mkdir -p "$OUT/own0" "$OUT/own1" "$OUT/other"
 $B serve --checkpoint "$CK" --addr 127.0.0.1:$PORT --max-batch 8 > "$OUT/serve.log" 2>&1 &
@@ -29,15 +22,15 @@ pid=$!
 trap 'kill $pid 2>/dev/null || true' EXIT
 sleep 6
 roll() { # episode-of-frame episode-of-actions seed out
-  $B rollout --server http://127.0.0.1:$PORT --obs "$video_dir/episode_$1.mp4" \
-    --actions "$DATA/data/chunk-000/episode_$2.parquet" --embodiment "$embodiment" \
+  $B rollout --server http://127.0.0.1:$PORT --obs "$DATA" --obs-episode "$1" \
+    --actions "$DATA" --episode "$2" --embodiment "$embodiment" \
     --chunks "$CHUNKS" --seed "$3" --out "$4" > /dev/null
 }
 for ((i = 0; i < N; i++)); do
-  e=$(printf %06d $i); o=$(printf %06d $((i + OFFSET)))
-  roll $e $e 0 "$OUT/own0/ep$e.mp4"
-  roll $e $e 1 "$OUT/own1/ep$e.mp4"
-  roll $e $o 0 "$OUT/other/ep$e.mp4"
+  e=$(printf %06d $i)
+  roll $i $i 0 "$OUT/own0/ep$e.mp4"
+  roll $i $i 1 "$OUT/own1/ep$e.mp4"
+  roll $i $((i + OFFSET)) 0 "$OUT/other/ep$e.mp4"
 done
 $B eval --pred "$OUT/own1" --ref "$OUT/own0" --metrics psnr,epe --skip-first 1 --out "$OUT/seed.json" > "$OUT/seed.txt" 2>&1
 $B eval --pred "$OUT/other" --ref "$OUT/own0" --metrics psnr,epe --skip-first 1 --out "$OUT/actions.json" > "$OUT/actions.txt" 2>&1

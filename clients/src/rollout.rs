@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use wmunit_data::lerobot::{ACTION, Column, EPISODE_INDEX, STATE, Table};
+use wmunit_data::LeRobotDataset;
+use wmunit_data::lerobot::{ACTION, Column, EPISODE_INDEX, Episode, STATE, Table};
 use wmunit_video::{Frame, Video, VideoFormat};
 
 use crate::remote::{Observation, Remote, RolloutInput};
@@ -24,17 +25,24 @@ pub struct RolloutArgs {
     /// TLS and token for secured servers.
     #[command(flatten)]
     pub connect: crate::connect::ConnectArgs,
-    /// The first frame: a PNG/JPEG (sent as it is), or a video whose first frame is used.
+    /// The first frame: a PNG/JPEG (sent as it is), a video whose first frame is used, or a
+    /// LeRobot dataset directory (any version): the first frame of episode `--obs-episode`
+    /// (else `--episode`, else 0), first camera.
     #[arg(long)]
     obs: PathBuf,
-    /// Actions: a LeRobot data table (v2.x `episode_000000.parquet`, or a v3.0 `file-000.parquet`
-    /// shared by several episodes: pick one with `--episode`; columns `observation.state` and
-    /// `action`) or a JSON file `{"state": [...], "actions": [[...], ...]}`.
+    /// Actions: a LeRobot dataset directory (any version; episode `--episode`, else 0), a LeRobot
+    /// data table (v2.x `episode_000000.parquet`, or a v3.0 `file-000.parquet` shared by several
+    /// episodes: pick one with `--episode`; columns `observation.state` and `action`) or a JSON
+    /// file `{"state": [...], "actions": [[...], ...]}`.
     #[arg(long)]
     actions: PathBuf,
-    /// The episode to take from a data table that holds several (its `episode_index` column).
+    /// The episode to take from a dataset or a data table that holds several (its
+    /// `episode_index`).
     #[arg(long)]
     episode: Option<i64>,
+    /// The episode whose first frame `--obs DATASET` sends, when not `--episode`'s.
+    #[arg(long)]
+    obs_episode: Option<i64>,
     /// Embodiment: name, id, or unique suffix (`humanoid` for `tabletop_humanoid`).
     #[arg(long)]
     embodiment: String,
@@ -77,6 +85,15 @@ impl ActionFile {
     }
 
     pub fn read(path: &Path, episode: Option<i64>) -> anyhow::Result<ActionFile> {
+        if path.is_dir() {
+            let (_, e) = dataset_episode(path, episode)?;
+            return Ok(ActionFile {
+                state_dim: e.state_dim,
+                states: e.state,
+                action_dim: e.action_dim,
+                actions: e.action,
+            });
+        }
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
@@ -151,15 +168,35 @@ impl ActionFile {
                 })
             }
             _ => bail!(
-                "{}: expected a LeRobot episode table (.parquet) or a JSON file (.json)",
+                "{}: expected a LeRobot dataset directory, episode table (.parquet) or a JSON file (.json)",
                 path.display()
             ),
         }
     }
 }
 
-/// The observation file as the server should receive it.
-pub fn read_observation(path: &Path) -> anyhow::Result<Observation> {
+/// Episode `episode` (0 when `None`) of the LeRobot dataset at `root`, checked as the trainer
+/// reads it.
+fn dataset_episode(root: &Path, episode: Option<i64>) -> anyhow::Result<(LeRobotDataset, Episode)> {
+    let ds = LeRobotDataset::open(root)?;
+    let index = usize::try_from(episode.unwrap_or(0))
+        .map_err(|_| anyhow::anyhow!("{}: episode {episode:?} is negative", root.display()))?;
+    let e = ds.episode(index)?;
+    Ok((ds, e))
+}
+
+/// The observation file as the server should receive it; a LeRobot dataset directory gives
+/// episode `episode`'s (0 when `None`) first frame of its first camera.
+pub fn read_observation(path: &Path, episode: Option<i64>) -> anyhow::Result<Observation> {
+    if path.is_dir() {
+        let (ds, e) = dataset_episode(path, episode)?;
+        let key = ds.first_video_key()?;
+        let first =
+            ds.frames(&e, &key)?.into_iter().next().with_context(|| {
+                format!("{}: episode {} has no frames", path.display(), e.index)
+            })?;
+        return Ok(Observation::Frame(first));
+    }
     match VideoFormat::of(path) {
         Some(VideoFormat::Image) => Ok(Observation::Encoded(
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?,
@@ -210,7 +247,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
 }
 
 async fn run_async(args: RolloutArgs) -> anyhow::Result<()> {
-    let observation = read_observation(&args.obs)?;
+    let observation = read_observation(&args.obs, args.obs_episode.or(args.episode))?;
     let file = ActionFile::read(&args.actions, args.episode)?;
     let mut remote = Remote::connect(&args.server, &args.connect.resolve()?).await?;
     let info = remote.info.clone();

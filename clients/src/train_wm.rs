@@ -19,11 +19,12 @@ use wmunit_data::{LeRobotDataset, LoadedEpisode, Normalizer, Registry, UNIFIED_D
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
 use wmunit_model::unit::UnitTokenizer;
+use wmunit_model::wm::autoencoder::AutoencoderConfig;
 use wmunit_model::wm::condition::raw_features;
 use wmunit_model::wm::dit::Dit;
 use wmunit_model::wm::flow::TimeSampling;
 use wmunit_model::wm::frames::frames_to_tensor;
-use wmunit_model::wm::pipeline::TOKENIZER_DIR;
+use wmunit_model::wm::pipeline::{AUTOENCODER_DIR, TOKENIZER_DIR};
 use wmunit_model::wm::readout::{ReadoutTarget, readout_loss};
 use wmunit_model::wm::ridge::{ReducedRank, Ridge, r_squared};
 use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
@@ -295,6 +296,26 @@ fn normalizer_for(
         ds.stats.get("action"),
         ds.modality.as_ref(),
     )?)
+}
+
+/// The temporal factor of the autoencoder an `--init` checkpoint was trained on: its own
+/// autoencoder's, which every saved world model carries.
+fn init_temporal_factor(dir: &Path, config: &WmConfig) -> anyhow::Result<usize> {
+    let path = dir.join(AUTOENCODER_DIR).join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--init {}: reading {}", dir.display(), path.display()))?;
+    let ae: AutoencoderConfig = serde_json::from_str(&text)
+        .with_context(|| format!("--init {}: parsing {}", dir.display(), path.display()))?;
+    let factor = ae.temporal_factor;
+    // A `raw` condition holds the factor's actions and the state per latent frame.
+    if config.cond == CondMode::Raw && config.dit.frame_cond_dim != (factor + 1) * UNIFIED_DIM {
+        bail!(
+            "--init {}: a `raw` condition of {} values does not match its autoencoder's temporal factor {factor}",
+            dir.display(),
+            config.dit.frame_cond_dim
+        );
+    }
+    Ok(factor)
 }
 
 /// The tokenizer a tokenizer mode conditions on: `--tokenizer`, else `--init`'s own.
@@ -1046,7 +1067,34 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         config.dit.depth = depth;
     }
+    // An `--init` `raw` checkpoint made on an autoencoder of another temporal factor reads
+    // another number of actions per latent frame: regrouped after loading
+    // ([`Dit::regroup_frame_actions`]). The tokenizer modes' conditions cannot move.
+    let mut regroups_from = None;
+    if let Some(dir) = init {
+        let source_factor = init_temporal_factor(dir, &config)?;
+        if source_factor != g {
+            if config.cond != CondMode::Raw {
+                bail!(
+                    "--init {} was trained on an autoencoder of temporal factor {source_factor}, --autoencoder {} has {g}; only a `raw` model moves to another factor",
+                    dir.display(),
+                    args.autoencoder.display()
+                );
+            }
+            if !args.horizon.is_multiple_of(source_factor) {
+                bail!(
+                    "--init {} groups {source_factor} frames per latent frame, which --horizon {} is not a multiple of",
+                    dir.display(),
+                    args.horizon
+                );
+            }
+            regroups_from = Some(source_factor);
+        }
+    }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
+    if regroups_from.is_some() {
+        config.dit.frame_cond_dim = (g + 1) * UNIFIED_DIM;
+    }
     if splits_frame_embed {
         if config.unit_features.state {
             bail!("--unit-per-frame true cannot split a checkpoint with a state input");
@@ -1106,7 +1154,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         let widens = source_channels != config.dit.latent_channels;
         let deepens = source_depth != config.dit.depth;
-        if splits_frame_embed || widens || deepens {
+        if splits_frame_embed || widens || deepens || regroups_from.is_some() {
             model = DitConfig {
                 frame_cond_dim: unsplit_frame_cond_dim,
                 latent_channels: source_channels,
@@ -1121,6 +1169,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         if splits_frame_embed {
             model = model.split_frame_embed(frames);
+        }
+        if let Some(from) = regroups_from {
+            model = model.regroup_frame_actions(from, g, UNIFIED_DIM)?;
+            eprintln!(
+                "its action condition regrouped from {from} to {g} frames per latent frame (each new slot reads the old slots it spans)"
+            );
         }
         if widens {
             model = model.widen_latent(config.dit.latent_channels)?;

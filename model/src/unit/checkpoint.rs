@@ -187,6 +187,7 @@ impl UnitTokenizer {
         }
         self.save_into(&mut store)
             .map_err(|e| err(&weights, e.to_string()))?;
+        crate::canonical_safetensors::canonicalise(&tmp).map_err(|e| err(&tmp, e.to_string()))?;
         std::fs::rename(&tmp, &weights).map_err(|e| err(&weights, e.to_string()))?;
         let config =
             serde_json::to_string_pretty(&self.config).map_err(|e| err(dir, e.to_string()))?;

@@ -528,6 +528,7 @@ impl Autoencoder {
         let tmp = dir.join(".model.safetensors.partial");
         self.save_into(&mut SafetensorsStore::from_file(&tmp))
             .map_err(|e| err(e.to_string()))?;
+        crate::canonical_safetensors::canonicalise(&tmp).map_err(|e| err(e.to_string()))?;
         std::fs::rename(&tmp, dir.join("model.safetensors")).map_err(|e| err(e.to_string()))?;
         let config = serde_json::to_string_pretty(&self.config).map_err(|e| err(e.to_string()))?;
         std::fs::write(dir.join("config.json"), config + "\n").map_err(|e| err(e.to_string()))

@@ -358,6 +358,57 @@ impl Dit {
         self
     }
 
+    /// The same `raw` network for an autoencoder grouping `to` frames per latent frame instead
+    /// of `from`: the per-frame condition `[a_0 … a_{from−1}, s]` (`slot` values each, the
+    /// state last) becomes `[a_0 … a_{to−1}, s]`. New action slot `i` reads every old slot
+    /// `k` it overlaps in time, weighted by the share of `k` it covers, so a new frame's
+    /// actions held over the old frame's span give the old embedding: from 4 to 2, `(a, b)`
+    /// embeds as `(a, a, b, b)` did; from 2 to 4, `(a, a, b, b)` as `(a, b)` did.
+    pub fn regroup_frame_actions(
+        mut self,
+        from: usize,
+        to: usize,
+        slot: usize,
+    ) -> Result<Dit, WmError> {
+        let want = (from + 1) * slot;
+        let layer = match (&self.bottleneck, &mut self.frame_embed) {
+            (None, Some(mlp)) if self.config.frame_cond_dim == want && from > 0 && to > 0 => {
+                &mut mlp.fc1
+            }
+            _ => {
+                return Err(WmError::invalid(
+                    "regrouped condition",
+                    format!(
+                        "a per-frame condition of {from} actions and a state, {want} values, read without a bottleneck; the DiT reads {}",
+                        self.config.frame_cond_dim
+                    ),
+                ));
+            }
+        };
+        let w = layer.weight.val();
+        let device = w.device();
+        let [_, d] = w.dims();
+        let old = |k: usize| w.clone().narrow(0, k * slot, slot);
+        let mut rows: Vec<Tensor<2>> = (0..to)
+            .map(|i| {
+                // Slot i spans [i·from, (i+1)·from) and slot k [k·to, (k+1)·to), in 1/(from·to).
+                (0..from).fold(Tensor::zeros([slot, d], &device), |acc, k| {
+                    let overlap =
+                        ((i + 1) * from).min((k + 1) * to) as i64 - (i * from).max(k * to) as i64;
+                    if overlap > 0 {
+                        acc + old(k) * (overlap as f32 / to as f32)
+                    } else {
+                        acc
+                    }
+                })
+            })
+            .collect();
+        rows.push(old(from));
+        layer.weight = Param::from_tensor(Tensor::cat(rows, 0).detach());
+        self.config.frame_cond_dim = (to + 1) * slot;
+        Ok(self)
+    }
+
     /// The same network for latents of `latent_channels` channels, more than its own (an
     /// autoencoder widened by `train autoencoder --latent-channels`): the input maps read the
     /// new channels through zero weights and the output predicts zero velocity on them, so it
@@ -832,6 +883,50 @@ mod tests {
         );
         let diff = (v - shared).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-5, "bottleneck {bottleneck}: {diff}");
+    }
+
+    /// Regrouped from 4 actions per latent frame to 2, `(a, b, s)` drives the network as
+    /// `(a, a, b, b, s)` drove the old one, and back from 2 to 4; a condition of another
+    /// width is refused.
+    #[test]
+    fn regrouped_actions_embed_as_the_held_actions_did() {
+        let device = Device::flex();
+        let slot = 3;
+        let run = |dit: &Dit, f: Tensor<3>| {
+            let x = Tensor::<5>::from_floats([[[[[0.3; 4]; 4]; 4]; 2]], &device);
+            let tau = Tensor::<2>::from_floats([[1.0, 0.4]], &device);
+            let per_frame = Some(f);
+            dit.forward(
+                x,
+                tau,
+                &DitCondition {
+                    context: None,
+                    per_frame,
+                },
+            )
+        };
+        let part = |f: &Tensor<3>, k: usize| f.clone().narrow(2, k * slot, slot);
+        let mut four = tiny(0, 5 * slot).init(&device);
+        open_gates(&mut four, &device);
+        let f2 = Tensor::<3>::random([1, 2, 3 * slot], Distribution::Normal(0.0, 1.0), &device);
+        let (a, b, s) = (part(&f2, 0), part(&f2, 1), part(&f2, 2));
+        let held = Tensor::cat(vec![a.clone(), a, b.clone(), b, s], 2);
+        let want = run(&four, held.clone());
+        let two = four.regroup_frame_actions(4, 2, slot).unwrap();
+        assert_eq!(two.config.frame_cond_dim, 3 * slot);
+        let diff = (run(&two, f2) - want.clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-5, "4 → 2: {diff}");
+        let back = two.regroup_frame_actions(2, 4, slot).unwrap();
+        let diff = (run(&back, held) - want).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "2 → 4: {diff}");
+        let err = back
+            .regroup_frame_actions(2, 1, slot)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("2 actions") && err.contains("15"), "{err}");
     }
 
     /// With a bottleneck the readout reads it (its input is the bottleneck's width), and a

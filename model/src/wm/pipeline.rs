@@ -465,6 +465,7 @@ impl WorldModel {
         self.dit
             .save_into(&mut SafetensorsStore::from_file(&tmp))
             .map_err(|e| WmError::checkpoint(format!("{}: {e}", tmp.display())))?;
+        crate::canonical_safetensors::canonicalise(&tmp).map_err(io)?;
         std::fs::rename(&tmp, dir.join(MODEL_FILE)).map_err(io)?;
         write_whitening(dir, &self.config.unit_features)?;
         write_atomic(&dir.join(CONFIG_FILE), to_json(&self.config)?.as_bytes())?;
