@@ -58,7 +58,9 @@ pub struct WmArgs {
     cond: String,
     #[arg(long)]
     out: PathBuf,
-    /// Start from this world-model checkpoint's weights (fine-tuning; same architecture).
+    /// Start from this world-model checkpoint's weights (fine-tuning; same architecture). A
+    /// `raw` checkpoint may come from an autoencoder of another temporal factor: its action
+    /// condition is regrouped to `--autoencoder`'s frames per latent frame.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Length of the run: the learning-rate schedule (warm-up, cosine decay) spans this many steps.
