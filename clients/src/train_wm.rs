@@ -302,22 +302,10 @@ fn normalizer_for(
 
 /// The temporal factor of the autoencoder an `--init` checkpoint was trained on: its own
 /// autoencoder's, which every saved world model carries.
-fn init_temporal_factor(dir: &Path, config: &WmConfig) -> anyhow::Result<usize> {
-    let path = dir.join(AUTOENCODER_DIR).join("config.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("--init {}: reading {}", dir.display(), path.display()))?;
-    let ae: AutoencoderConfig = serde_json::from_str(&text)
-        .with_context(|| format!("--init {}: parsing {}", dir.display(), path.display()))?;
-    let factor = ae.temporal_factor;
-    // A `raw` condition holds the factor's actions and the state per latent frame.
-    if config.cond == CondMode::Raw && config.dit.frame_cond_dim != (factor + 1) * UNIFIED_DIM {
-        bail!(
-            "--init {}: a `raw` condition of {} values does not match its autoencoder's temporal factor {factor}",
-            dir.display(),
-            config.dit.frame_cond_dim
-        );
-    }
-    Ok(factor)
+fn init_temporal_factor(dir: &Path) -> anyhow::Result<usize> {
+    let ae = AutoencoderConfig::read(&dir.join(AUTOENCODER_DIR))
+        .map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
+    Ok(ae.temporal_factor)
 }
 
 /// The tokenizer a tokenizer mode conditions on: `--tokenizer`, else `--init`'s own.
@@ -1074,20 +1062,13 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     // ([`Dit::regroup_frame_actions`]). The tokenizer modes' conditions cannot move.
     let mut regroups_from = None;
     if let Some(dir) = init {
-        let source_factor = init_temporal_factor(dir, &config)?;
+        let source_factor = init_temporal_factor(dir)?;
         if source_factor != g {
             if config.cond != CondMode::Raw {
                 bail!(
                     "--init {} was trained on an autoencoder of temporal factor {source_factor}, --autoencoder {} has {g}; only a `raw` model moves to another factor",
                     dir.display(),
                     args.autoencoder.display()
-                );
-            }
-            if !args.horizon.is_multiple_of(source_factor) {
-                bail!(
-                    "--init {} groups {source_factor} frames per latent frame, which --horizon {} is not a multiple of",
-                    dir.display(),
-                    args.horizon
                 );
             }
             regroups_from = Some(source_factor);

@@ -517,6 +517,22 @@ pub struct CheckpointError {
     pub message: String,
 }
 
+impl AutoencoderConfig {
+    /// `dir/config.json`, parsed and validated.
+    pub fn read(dir: &Path) -> Result<AutoencoderConfig, CheckpointError> {
+        let err = |m: String| CheckpointError {
+            path: dir.to_path_buf(),
+            message: format!("config.json: {m}"),
+        };
+        let text =
+            std::fs::read_to_string(dir.join("config.json")).map_err(|e| err(e.to_string()))?;
+        let config: AutoencoderConfig =
+            serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        config.validate().map_err(err)?;
+        Ok(config)
+    }
+}
+
 impl Autoencoder {
     /// Writes `dir/config.json` and `dir/model.safetensors` (burn parameter names).
     pub fn save(&self, dir: &Path) -> Result<(), CheckpointError> {
@@ -546,13 +562,7 @@ impl Autoencoder {
                     .into(),
             ));
         }
-        let text = std::fs::read_to_string(dir.join("config.json"))
-            .map_err(|e| err(format!("config.json: {e}")))?;
-        let config: AutoencoderConfig =
-            serde_json::from_str(&text).map_err(|e| err(format!("config.json: {e}")))?;
-        config
-            .validate()
-            .map_err(|e| err(format!("config.json: {e}")))?;
+        let config = AutoencoderConfig::read(dir)?;
         let weights = dir.join("model.safetensors");
         if !weights.is_file() {
             return Err(err(
