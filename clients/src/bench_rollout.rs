@@ -156,6 +156,7 @@ fn held_out_spec(
             steps,
             guidance: None,
             seed: index as u64,
+            scene: None,
         },
         truth,
     ))

@@ -232,6 +232,7 @@ impl Setup<'_> {
             steps: self.steps,
             guidance: self.guidance,
             seed,
+            scene: None,
         }
     }
 }

@@ -19,7 +19,7 @@ use wmunit_metrics::epe::epe_video;
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::ssim::{SsimVariant, ssim_frame};
 use wmunit_metrics::weights::shipped;
-use wmunit_model::wm::{RolloutSpec, WorldModel};
+use wmunit_model::wm::{RolloutSpec, SceneState, WorldModel};
 use wmunit_video::{Frame, Video, write_video};
 
 use crate::connect::Connect;
@@ -86,6 +86,19 @@ struct CrossArgs {
     /// Both models in-process (the default without `--server`/`--raw-server`).
     #[arg(long, conflicts_with_all = ["server", "raw_server"])]
     local: bool,
+    /// The state the DiT reads in the rollouts driven by the source's actions (the source and
+    /// control rows): `source`, the actions' own embodiment's, as a Rollout call sends it;
+    /// `target`, the scene's body's recorded state at each chunk's start, the tokenizer still
+    /// reading the source's (the features' own transfer, every row given the same poses).
+    /// In-process only.
+    #[arg(long, value_enum, default_value_t = SceneStateArg::Source)]
+    scene_state: SceneStateArg,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SceneStateArg {
+    Source,
+    Target,
 }
 
 #[derive(Debug, Serialize)]
@@ -140,9 +153,7 @@ fn spec(
             common.episode
         );
     }
-    let state = (0..chunks)
-        .flat_map(|c| actor.states[c * hz * dim..(c * hz + 1) * dim].to_vec())
-        .collect();
+    let state = chunk_states(actor, hz, chunks);
     Ok(RolloutSpec {
         observation: observation.clone(),
         embodiment: actor.kind.embodiment().into(),
@@ -152,7 +163,29 @@ fn spec(
         steps: common.steps,
         guidance: None,
         seed: common.seed,
+        scene: None,
     })
+}
+
+/// `actor`'s recorded state at the start of each of `chunks` chunks of `hz`.
+fn chunk_states(actor: &wmunit_data::tabletop::Episode, hz: usize, chunks: usize) -> Vec<f32> {
+    let dim = actor.kind.dim();
+    (0..chunks)
+        .flat_map(|c| actor.states[c * hz * dim..(c * hz + 1) * dim].to_vec())
+        .collect()
+}
+
+/// `spec` with the scene's body (`target`) given its own recorded states.
+fn with_scene(
+    mut spec: RolloutSpec,
+    target: &wmunit_data::tabletop::Episode,
+    hz: usize,
+) -> RolloutSpec {
+    spec.scene = Some(SceneState {
+        embodiment: target.kind.embodiment().into(),
+        state: chunk_states(target, hz, spec.chunks),
+    });
+    spec
 }
 
 fn score(
@@ -413,8 +446,17 @@ fn cross_embodiment(common: &Common, cross: &CrossArgs) -> anyhow::Result<()> {
                 s.chunks,
                 common,
             )?;
-            control_specs.push(c);
-            cross_specs.push(s);
+            let scene = cross.scene_state == SceneStateArg::Target;
+            control_specs.push(if scene {
+                with_scene(c, target, info.horizon)
+            } else {
+                c
+            });
+            cross_specs.push(if scene {
+                with_scene(s, target, info.horizon)
+            } else {
+                s
+            });
         }
         let runs = [
             ("source actions", false, &cross_specs),

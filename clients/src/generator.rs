@@ -106,6 +106,12 @@ impl Generator {
         match self {
             Generator::Local(wm) => Ok(wm.rollout(specs, |_, _, _| {})?),
             Generator::Remote(c) => {
+                if specs.iter().any(|s| s.scene.is_some()) {
+                    anyhow::bail!(
+                        "a rollout with the scene's own state (cross-embodiment `--scene-state \
+                         target`) runs in-process only; the Rollout call does not carry it"
+                    );
+                }
                 let Connection { remote, rt } = &mut **c;
                 let requests = specs
                     .into_iter()

@@ -1667,6 +1667,7 @@ pub fn evaluate(
                 steps: None,
                 guidance: None,
                 seed: 0,
+                scene: None,
             });
             truth.push(
                 rc.iter()

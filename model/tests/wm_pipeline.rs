@@ -5,7 +5,9 @@
 
 use burn::tensor::Device;
 use wmunit_model::wm::tiny::{tiny_config, tiny_model, tiny_model_with, write_tiny_checkpoint};
-use wmunit_model::wm::{CondMode, ContextSource, RolloutSpec, SessionSpec, WmError, WorldModel};
+use wmunit_model::wm::{
+    CondMode, ContextSource, RolloutSpec, SceneState, SessionSpec, WmError, WorldModel,
+};
 use wmunit_video::Frame;
 
 fn observation(seed: u8) -> Frame {
@@ -45,6 +47,7 @@ fn spec(wm: &WorldModel, embodiment: &str, chunks: usize, seed: u64) -> RolloutS
         steps: None,
         guidance: None,
         seed,
+        scene: None,
     }
 }
 
@@ -374,5 +377,72 @@ fn later_chunks_can_take_the_last_generated_latent_as_context() {
             reencoded[4..],
             "T = {t}: the context source changed nothing"
         );
+    }
+}
+
+/// A rollout driven by another embodiment's actions may give the DiT the scene's body's state:
+/// the scene of the actions' own embodiment and state changes nothing, another state changes the
+/// video, batching still does not, and a bad scene is refused with its field named.
+#[test]
+fn a_cross_embodiment_rollout_reads_the_scene_state() {
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Raw, &device).unwrap();
+    let humanoid = wm
+        .info()
+        .embodiments
+        .iter()
+        .find(|e| e.name == "tabletop_humanoid")
+        .unwrap()
+        .state_dim;
+    let plain = spec(&wm, "tabletop_human", 2, 6);
+    let scene = |embodiment: &str, state: Vec<f32>| {
+        let mut s = plain.clone();
+        s.scene = Some(SceneState {
+            embodiment: embodiment.into(),
+            state,
+        });
+        s
+    };
+    let run = |specs: Vec<RolloutSpec>| wm.rollout(specs, |_, _, _| {}).unwrap();
+    // Per-chunk scene states equal to the ones the rollout derives: the same video.
+    let a = wm
+        .info()
+        .embodiments
+        .iter()
+        .find(|e| e.name == "tabletop_human")
+        .unwrap()
+        .action_dim;
+    let h = wm.info().horizon;
+    let derived = [
+        plain.state.clone(),
+        plain.actions[(h - 1) * a..h * a].to_vec(),
+    ]
+    .concat();
+    let own = scene("tabletop_human", derived);
+    assert_eq!(run(vec![plain.clone()]), run(vec![own]));
+    let cross = scene("tabletop_humanoid", vec![0.3; humanoid]);
+    let alone = run(vec![cross.clone()]).remove(0);
+    assert_ne!(
+        alone,
+        run(vec![plain.clone()]).remove(0),
+        "the scene state must matter"
+    );
+    let batched = run(vec![plain.clone(), cross.clone()]);
+    assert_eq!(batched[0], run(vec![plain.clone()]).remove(0));
+    assert_eq!(batched[1], alone);
+    for (want, bad) in [
+        ("scene.embodiment", scene("octopus", vec![0.0; humanoid])),
+        (
+            "scene.state",
+            scene("tabletop_humanoid", vec![0.0; humanoid + 1]),
+        ),
+        (
+            "scene.state",
+            scene("tabletop_humanoid", vec![f32::NAN; humanoid]),
+        ),
+    ] {
+        let e = wm.start(bad).unwrap_err();
+        let msg = e.to_string();
+        assert_eq!(field(e), want, "{msg}");
     }
 }

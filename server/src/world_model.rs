@@ -83,6 +83,7 @@ impl Engine for WorldModel {
                 steps: spec.steps,
                 guidance: spec.guidance,
                 seed: spec.seed,
+                scene: None,
             },
         )
         .map_err(engine_error)

@@ -165,15 +165,17 @@ impl CondMode {
     }
 }
 
-/// Each chunk's state repeated for its `frames` latent frames, `[B, frames, UNIFIED_DIM]`, zero
-/// where the condition is dropped (`keep[i] = false`).
+/// Each chunk's state as the DiT reads it ([`ChunkBatch::dit_state`]) repeated for its `frames`
+/// latent frames, `[B, frames, UNIFIED_DIM]`, zero where the condition is dropped
+/// (`keep[i] = false`).
 fn frame_states(chunks: &ChunkBatch, keep: &[bool], frames: usize, device: &Device) -> Tensor<3> {
     let u = UNIFIED_DIM;
+    let states = chunks.dit_state();
     let v: Vec<f32> = keep
         .iter()
         .enumerate()
         .flat_map(|(row, &k)| {
-            let s = &chunks.state[row * u..(row + 1) * u];
+            let s = &states[row * u..(row + 1) * u];
             let m = if k { 1.0 } else { 0.0 };
             (0..frames).flat_map(move |_| s.iter().map(move |x| x * m))
         })
@@ -394,6 +396,11 @@ pub struct ChunkBatch {
     pub actions: Vec<f32>,
     /// `[B, UNIFIED_DIM]`
     pub state: Vec<f32>,
+    /// `[B, UNIFIED_DIM]`: the state of the body in the scene, which the DiT reads where it reads
+    /// a state; empty when that is every chunk's own `state` (always, but in rollouts driven by
+    /// another embodiment's actions: the tokenizer then reads the actions' own state, the DiT
+    /// the scene's). Push every chunk of a batch with one or none.
+    pub scene_state: Vec<f32>,
     pub embodiment_ids: Vec<u32>,
     /// `[B, horizon, UNIFIED_DIM]`, true on the embodiment's own (unpadded) dimensions; empty
     /// when the chunks were pushed without it (rollouts, which never need it).
@@ -430,6 +437,30 @@ impl ChunkBatch {
         self.embodiment_ids.push(embodiment_id);
     }
 
+    /// [`ChunkBatch::push`] with the state of the body in the scene (`[UNIFIED_DIM]`), when the
+    /// actions are another embodiment's.
+    pub fn push_scene(
+        &mut self,
+        actions: &[f32],
+        state: &[f32],
+        scene_state: &[f32],
+        embodiment_id: u32,
+    ) {
+        debug_assert_eq!(scene_state.len(), UNIFIED_DIM);
+        debug_assert_eq!(self.scene_state.len(), self.state.len());
+        self.push(actions, state, embodiment_id);
+        self.scene_state.extend_from_slice(scene_state);
+    }
+
+    /// The state the DiT reads: the scene's where given, else each chunk's own.
+    pub fn dit_state(&self) -> &[f32] {
+        if !self.is_empty() && self.scene_state.len() == self.state.len() {
+            &self.scene_state
+        } else {
+            &self.state
+        }
+    }
+
     /// [`ChunkBatch::push`] with the chunk's action mask `[horizon, UNIFIED_DIM]` (what the
     /// data layer's padding returns). Push every chunk of a batch this way or none.
     pub fn push_masked(
@@ -457,6 +488,11 @@ impl ChunkBatch {
         ChunkBatch {
             actions: crate::distributed::select(&self.actions, per, rows),
             state: crate::distributed::select(&self.state, UNIFIED_DIM, rows),
+            scene_state: if self.scene_state.is_empty() {
+                Vec::new()
+            } else {
+                crate::distributed::select(&self.scene_state, UNIFIED_DIM, rows)
+            },
             embodiment_ids: crate::distributed::select(&self.embodiment_ids, 1, rows),
             action_mask: match self.action_mask() {
                 Some(m) => crate::distributed::select(m, per, rows),
@@ -667,6 +703,57 @@ mod tests {
                         "row {row} frame {j} per_frame {per_frame}"
                     );
                 }
+            }
+        }
+    }
+
+    /// A cross-embodiment chunk: the tokenizer reads the actions' own state (its features are
+    /// those of the chunk without a scene) and the DiT's state input is the scene's, in `unit`
+    /// and `raw` alike; a batch pushed without scenes reads each chunk's own state.
+    #[test]
+    fn the_dit_reads_the_scene_state_and_the_tokenizer_the_actions_own() {
+        let device = Device::flex();
+        device.seed(5);
+        let tok = UnitTokenizer::init(&tiny_unit_config(), 16, 4, &device).unwrap();
+        let (horizon, g) = (8, 4);
+        let mut rng = Rng::new(7);
+        let a: Vec<f32> = (0..horizon * UNIFIED_DIM)
+            .map(|_| rng.normal() as f32)
+            .collect();
+        let own: Vec<f32> = (0..UNIFIED_DIM).map(|_| rng.normal() as f32).collect();
+        let scene: Vec<f32> = (0..UNIFIED_DIM).map(|_| rng.normal() as f32).collect();
+        let mut plain = ChunkBatch::new(horizon, g);
+        plain.push(&a, &own, 1);
+        let mut cross = ChunkBatch::new(horizon, g);
+        cross.push_scene(&a, &own, &scene, 1);
+        assert_eq!(plain.dit_state(), own.as_slice());
+        assert_eq!(cross.dit_state(), scene.as_slice());
+        assert_eq!(cross.select(&[0]), cross, "select keeps the scene");
+        let features = UnitFeatures {
+            adaln: true,
+            per_frame: true,
+            state: true,
+            ..UnitFeatures::default()
+        };
+        let flat = |t: Tensor<3>| -> Vec<f32> { t.into_data().try_into_vec_as().unwrap() };
+        for mode in [CondMode::Unit, CondMode::Raw] {
+            let cond = |c: &ChunkBatch| {
+                mode.condition(Some(&tok), &features, c, &[true], &device)
+                    .unwrap()
+            };
+            let (p, c) = (cond(&plain), cond(&cross));
+            if mode == CondMode::Unit {
+                assert_eq!(flat(p.context.unwrap()), flat(c.context.unwrap()));
+            }
+            let (p, c) = (flat(p.per_frame.unwrap()), flat(c.per_frame.unwrap()));
+            let width = p.len() / (horizon / g + 1);
+            for j in 0..=horizon / g {
+                let frame = |v: &[f32]| v[j * width..(j + 1) * width].to_vec();
+                let (pf, cf) = (frame(&p), frame(&c));
+                let cut = width - UNIFIED_DIM;
+                assert_eq!(pf[..cut], cf[..cut], "{mode} frame {j}: the actions' part");
+                assert_eq!(&pf[cut..], own.as_slice(), "{mode} frame {j}");
+                assert_eq!(&cf[cut..], scene.as_slice(), "{mode} frame {j}");
             }
         }
     }

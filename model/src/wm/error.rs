@@ -19,6 +19,14 @@ impl WmError {
         }
     }
 
+    /// The same error with a bad-request's field named `field` (an input nested in a request).
+    pub fn in_field(self, field: &str) -> WmError {
+        match self {
+            WmError::Invalid { expected, .. } => WmError::invalid(field, expected),
+            other => other,
+        }
+    }
+
     pub fn checkpoint(message: impl std::fmt::Display) -> WmError {
         WmError::Checkpoint(message.to_string())
     }

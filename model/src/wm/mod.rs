@@ -24,5 +24,5 @@ pub use condition::{ChunkBatch, CondMode, UnitFeatures};
 pub use dit::{Dit, DitCondition, DitConfig};
 pub use error::WmError;
 pub use pipeline::{ActionEncoding, EmbodimentInfo, ModelInfo, WmConfig, WorldModel};
-pub use rollout::{ContextSource, Rollout, RolloutSpec, SessionSpec};
+pub use rollout::{ContextSource, Rollout, RolloutSpec, SceneState, SessionSpec};
 pub use sampler::{Method, SamplerConfig};

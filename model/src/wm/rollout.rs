@@ -60,6 +60,30 @@ pub struct RolloutSpec {
     /// Classifier-free guidance weight; `None` = the checkpoint's default.
     pub guidance: Option<f32>,
     pub seed: u64,
+    /// The body in the observation, when the actions are another embodiment's (cross-embodiment
+    /// conditioning); `None` = the actions' own embodiment is the one in the scene.
+    pub scene: Option<SceneState>,
+}
+
+/// The embodiment in a cross-embodiment rollout's scene and its state, in its raw units: the
+/// DiT reads this state (the body it draws), while the tokenizer reads the actions with their
+/// own embodiment's `state`. `[state_dim]` holds for every chunk (the scene's body has no
+/// actions here to carry it forward); `[chunks, state_dim]` gives each chunk's start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneState {
+    pub embodiment: String,
+    pub state: Vec<f32>,
+}
+
+/// One chunk's condition inputs, in the unified layout.
+#[derive(Debug, Clone)]
+struct ChunkInput {
+    /// `[horizon, UNIFIED_DIM]`
+    actions: Vec<f32>,
+    /// `[UNIFIED_DIM]`, the actions' own embodiment's state.
+    state: Vec<f32>,
+    /// `[UNIFIED_DIM]`, the scene's body's state, when it is another embodiment.
+    scene_state: Option<Vec<f32>>,
 }
 
 /// A rollout in progress.
@@ -67,8 +91,8 @@ pub struct RolloutSpec {
 pub struct Rollout {
     /// `[C·h·w]` latent of the frame the next chunk starts from.
     latent: Vec<f32>,
-    /// Per chunk: unified actions `[horizon, UNIFIED_DIM]` and state `[UNIFIED_DIM]`.
-    chunks: Vec<(Vec<f32>, Vec<f32>)>,
+    /// Per chunk: its condition inputs.
+    chunks: Vec<ChunkInput>,
     /// The normaliser's embodiment name, for chunks appended later.
     embodiment: String,
     /// Whether a chunk's state is the previous chunk's last action when not given.
@@ -155,6 +179,10 @@ impl WorldModel {
                 ),
             ));
         };
+        let scene_states = match &spec.scene {
+            Some(scene) => Some(self.scene_states(scene, k)?),
+            None => None,
+        };
         let mut rollout = self.open(SessionSpec {
             observation: spec.observation,
             embodiment: spec.embodiment,
@@ -170,8 +198,44 @@ impl WorldModel {
                 state,
                 &spec.actions[c * hz * a..(c + 1) * hz * a],
             )?;
+            if let (Some(states), Some(chunk)) = (&scene_states, rollout.chunks.last_mut()) {
+                chunk.scene_state = Some(states[c].clone());
+            }
         }
         Ok(rollout)
+    }
+
+    /// A scene's states, unified, one per chunk of `k`.
+    fn scene_states(&self, scene: &SceneState, k: usize) -> Result<Vec<Vec<f32>>, WmError> {
+        let norm = self
+            .normalizer(&scene.embodiment)
+            .map_err(|e| e.in_field("scene.embodiment"))?;
+        let e = self.embodiment_info(norm.embodiment_id, &norm.embodiment)?;
+        let s = e.state_dim;
+        let per_chunk = if scene.state.len() == s {
+            false
+        } else if scene.state.len() == k * s {
+            true
+        } else {
+            return Err(WmError::invalid(
+                "scene.state",
+                format!(
+                    "{s} values (or {k} × {s} for per-chunk states) for {}, got {}",
+                    e.name,
+                    scene.state.len()
+                ),
+            ));
+        };
+        let no_actions = vec![0.0; self.info().horizon * e.action_dim];
+        (0..k)
+            .map(|c| {
+                let at = if per_chunk { c * s } else { 0 };
+                let raw = &scene.state[at..at + s];
+                self.unify(norm, raw, &no_actions)
+                    .map(|(state, _)| state)
+                    .map_err(|e| e.in_field("scene.state"))
+            })
+            .collect()
     }
 
     /// Opens an interactive session: validates it and encodes its observation. It has no chunk
@@ -266,7 +330,11 @@ impl WorldModel {
             None => &rollout.first_state,
         };
         let (state, unified) = self.unify(norm, state, actions)?;
-        rollout.chunks.push((unified, state));
+        rollout.chunks.push(ChunkInput {
+            actions: unified,
+            state,
+            scene_state: None,
+        });
         rollout.last_action = actions[(hz - 1) * e.action_dim..].to_vec();
         Ok(())
     }
@@ -345,6 +413,8 @@ impl WorldModel {
         let mut x0 = Vec::with_capacity(n * per);
         let mut noise = Vec::with_capacity(n * lat * per);
         let mut chunks = ChunkBatch::new(hz, g);
+        // A batch mixing cross-embodiment rollouts with others gives every row a scene state.
+        let any_scene = group.iter().any(|r| r.chunks[r.done].scene_state.is_some());
         let mut weights = Vec::with_capacity(n);
         // Context noise (for models trained with it): the conditioning latent is sampled at
         // τ₀ = 1 − σ, drawn from the rollout's own generator.
@@ -361,8 +431,13 @@ impl WorldModel {
                 x0.extend_from_slice(&r.latent);
             }
             noise.extend((0..lat * per).map(|_| r.rng.normal() as f32));
-            let (actions, state) = &r.chunks[r.done];
-            chunks.push(actions, state, r.embodiment_id);
+            let chunk = &r.chunks[r.done];
+            if any_scene {
+                let scene = chunk.scene_state.as_ref().unwrap_or(&chunk.state);
+                chunks.push_scene(&chunk.actions, &chunk.state, scene, r.embodiment_id);
+            } else {
+                chunks.push(&chunk.actions, &chunk.state, r.embodiment_id);
+            }
             weights.push(r.guidance as f32);
         }
         let x0 = Tensor::<5>::from_data(TensorData::new(x0, [n, 1, c, lh, lw]), &device);
@@ -377,6 +452,7 @@ impl WorldModel {
         if cfg {
             both.actions.extend_from_slice(&chunks.actions);
             both.state.extend_from_slice(&chunks.state);
+            both.scene_state.extend_from_slice(&chunks.scene_state);
             both.embodiment_ids
                 .extend_from_slice(&chunks.embodiment_ids);
         }
