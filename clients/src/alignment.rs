@@ -6,6 +6,8 @@
 //! - Paired retrieval: how often a point's nearest neighbour among the other embodiment's points
 //!   is its own counterpart (top-1), or among the 5 nearest (top-5), both directions averaged;
 //!   chance is 1/n.
+//! - `standardise_each`: each set's features z-scored on its own statistics (per dimension), so
+//!   the alignment can be read with the embodiments' first two moments matched (no pairing used).
 //! - `pca2`: the points' coordinates on their two principal axes, for scatter plots.
 
 use serde::Serialize;
@@ -67,6 +69,40 @@ pub fn alignment(a: &[Vec<f32>], b: &[Vec<f32>], k: usize) -> Alignment {
         top5: frac(&|x| x < 5),
         chance_top1: 1.0 / n.max(1) as f64,
     }
+}
+
+/// `points` z-scored per dimension on their own mean and deviation (a constant dimension, such as
+/// padding, becomes 0).
+pub fn standardise_each(points: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let n = points.len().max(1) as f64;
+    let d = points.first().map_or(0, Vec::len);
+    let mean: Vec<f64> = (0..d)
+        .map(|j| points.iter().map(|p| f64::from(p[j])).sum::<f64>() / n)
+        .collect();
+    let std: Vec<f64> = (0..d)
+        .map(|j| {
+            let v = points
+                .iter()
+                .map(|p| (f64::from(p[j]) - mean[j]).powi(2))
+                .sum::<f64>()
+                / n;
+            v.sqrt()
+        })
+        .collect();
+    points
+        .iter()
+        .map(|p| {
+            (0..d)
+                .map(|j| {
+                    if std[j] > 1e-12 {
+                        ((f64::from(p[j]) - mean[j]) / std[j]) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// Coordinates of each point on the first two principal axes (power iteration on the centred
@@ -147,6 +183,36 @@ mod tests {
         assert_eq!(al.top5, 1.0);
         assert!(al.knn_mixing > 0.8, "{al:?}");
         assert_eq!(al.chance_top1, 0.05);
+    }
+
+    #[test]
+    fn standardising_each_set_undoes_a_per_set_scale_and_shift() {
+        // b is a scaled and shifted copy of a with a constant (padding) dimension: standardised
+        // on their own statistics the two coincide, and every counterpart is found.
+        let a: Vec<Vec<f32>> = grid(0.0)
+            .into_iter()
+            .map(|p| vec![p[0], p[1], 0.0])
+            .collect();
+        let b: Vec<Vec<f32>> = a
+            .iter()
+            .map(|p| vec![3.0 * p[0] + 50.0, 0.5 * p[1] - 7.0, 2.0])
+            .collect();
+        assert_eq!(alignment(&a, &b, 4).knn_mixing, 0.0);
+        let (sa, sb) = (standardise_each(&a), standardise_each(&b));
+        for (x, y) in sa.iter().zip(&sb) {
+            assert!(
+                x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-5),
+                "{x:?} {y:?}"
+            );
+            assert_eq!(x[2], 0.0, "a constant dimension becomes 0");
+        }
+        let mean: f32 = sa.iter().map(|p| p[0]).sum::<f32>() / 20.0;
+        let var: f32 = sa.iter().map(|p| p[0] * p[0]).sum::<f32>() / 20.0;
+        assert!(
+            mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-4,
+            "{mean} {var}"
+        );
+        assert!(alignment(&sa, &sb, 4).knn_mixing > 0.8);
     }
 
     #[test]

@@ -27,7 +27,7 @@ use wmunit_video::Frame;
 
 use crate::train::images_to_tensor;
 
-use crate::alignment::{Alignment, alignment, pca2};
+use crate::alignment::{Alignment, alignment, pca2, standardise_each};
 use crate::linear_probe::held_out_r2;
 
 #[derive(Args)]
@@ -152,6 +152,8 @@ struct TokenizerReport {
     checkpoint: String,
     reconstruction: Vec<Reconstruction>,
     alignment: Alignment,
+    /// The same with each embodiment's features z-scored on its own statistics.
+    alignment_standardised: Alignment,
 }
 
 #[derive(Debug, Serialize)]
@@ -442,11 +444,17 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
             )?);
         }
         let al = alignment(&encoded[0].features, &encoded[1].features, args.knn);
+        let al_std = alignment(
+            &standardise_each(&encoded[0].features),
+            &standardise_each(&encoded[1].features),
+            args.knn,
+        );
         pca_sets.push([encoded[0].features.clone(), encoded[1].features.clone()]);
         tokenizers.push(TokenizerReport {
             checkpoint: dir.display().to_string(),
             reconstruction: encoded.into_iter().map(|e| e.reconstruction).collect(),
             alignment: al,
+            alignment_standardised: al_std,
         });
     }
     let raw = raw.context("no tokenizer")?;
@@ -500,6 +508,10 @@ fn print(report: &Report, sources: &[Source; 2]) {
     row("raw actions", &report.raw_actions);
     for t in &report.tokenizers {
         row(&t.checkpoint, &t.alignment);
+        row(
+            &format!("{}, each standardised", t.checkpoint),
+            &t.alignment_standardised,
+        );
     }
     println!(
         "  {:<40} {:>10} {:>10} {:>8} {:>8} {:>8}",
