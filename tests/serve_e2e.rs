@@ -94,6 +94,52 @@ fn chunks_stream_in_order_and_a_seed_fixes_the_frames() {
     s.shutdown();
 }
 
+/// A cross-embodiment request's scene body reaches the model: the body of the actions' own
+/// embodiment at their own state gives the frames of a request without one, another body's state
+/// other frames, and a bad scene is refused naming `scene.state`. (The tiny `raw` model reads the
+/// state in its DiT, so the test can tell.)
+#[test]
+fn a_scene_body_travels_over_the_wire() {
+    let s = TestServer::start_with(config(4, 4), wmunit_model::wm::CondMode::Raw);
+    let info = s.info();
+    let mut c = s.client();
+    let human = info
+        .embodiments
+        .iter()
+        .find(|e| e.name == "tabletop_human")
+        .unwrap()
+        .clone();
+    let frames = |req: pb::RolloutRequest| -> Result<Vec<_>, tonic::Status> {
+        let mut c = c.clone();
+        let chunks = s.rt.block_on(collect(&mut c, req))?;
+        Ok(chunks
+            .iter()
+            .flat_map(|ch| decode_frames(ch).unwrap())
+            .collect())
+    };
+    let plain = request(&info, 1, 5, 1);
+    let with = |embodiment: &str, state: Vec<f32>| {
+        let mut r = plain.clone();
+        r.scene = Some(pb::SceneBody {
+            embodiment: Some(pb::scene_body::Embodiment::EmbodimentName(
+                embodiment.into(),
+            )),
+            state,
+        });
+        r
+    };
+    let first = frames(plain.clone()).unwrap();
+    let own = with("tabletop_humanoid", plain.state.clone());
+    assert_eq!(frames(own).unwrap(), first);
+    let cross = frames(with("tabletop_human", vec![0.4; human.state_dim as usize])).unwrap();
+    assert_ne!(cross, first, "the scene's state must reach the model");
+    let bad = with("tabletop_human", vec![0.4; human.state_dim as usize + 1]);
+    let err = s.rt.block_on(collect(&mut c, bad)).unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("scene.state"), "{}", err.message());
+    s.shutdown();
+}
+
 #[test]
 fn every_bad_request_is_invalid_argument_naming_the_field() {
     let s = TestServer::start(config(2, 2));

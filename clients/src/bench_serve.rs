@@ -357,6 +357,7 @@ async fn load(
                     guidance: None,
                     seed,
                     raw_frames,
+                    scene: None,
                 };
                 let t0 = Instant::now();
                 if sessions {

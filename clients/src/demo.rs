@@ -90,7 +90,6 @@ struct CrossArgs {
     /// control rows): `source`, the actions' own embodiment's, as a Rollout call sends it;
     /// `target`, the scene's body's recorded state at each chunk's start, the tokenizer still
     /// reading the source's (the features' own transfer, every row given the same poses).
-    /// In-process only.
     #[arg(long, value_enum, default_value_t = SceneStateArg::Source)]
     scene_state: SceneStateArg,
 }

@@ -140,6 +140,7 @@ pub fn run(args: &ServerEvalArgs, config: &EvalConfig) -> anyhow::Result<EvalRep
                 guidance: None,
                 seed: args.seed.wrapping_add(i as u64),
                 raw_frames: true,
+                scene: None,
             };
             let request = remote.request(&input)?;
             let generated = remote

@@ -106,12 +106,6 @@ impl Generator {
         match self {
             Generator::Local(wm) => Ok(wm.rollout(specs, |_, _, _| {})?),
             Generator::Remote(c) => {
-                if specs.iter().any(|s| s.scene.is_some()) {
-                    anyhow::bail!(
-                        "a rollout with the scene's own state (cross-embodiment `--scene-state \
-                         target`) runs in-process only; the Rollout call does not carry it"
-                    );
-                }
                 let Connection { remote, rt } = &mut **c;
                 let requests = specs
                     .into_iter()
@@ -262,6 +256,7 @@ fn session_input(s: SessionSpec) -> RolloutInput {
         guidance: s.guidance,
         seed: s.seed,
         raw_frames: true,
+        scene: None,
     }
 }
 
@@ -277,5 +272,6 @@ fn input(s: RolloutSpec) -> RolloutInput {
         guidance: s.guidance,
         seed: s.seed,
         raw_frames: true,
+        scene: s.scene,
     }
 }

@@ -116,6 +116,7 @@ pub fn run(args: InteractArgs) -> anyhow::Result<()> {
             // As `wmunit eval policy` seeds this episode's session, so both show the same.
             seed: args.seed.wrapping_add(start.index as u64),
             raw_frames: true,
+            scene: None,
         })?;
         let mut session = remote.interact(open).await?;
         let mut policy = start.policy(&args.policy, args.seed)?;

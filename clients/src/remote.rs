@@ -6,6 +6,7 @@ use std::io::Cursor;
 use anyhow::{Context, bail};
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
+use wmunit_model::wm::SceneState;
 use wmunit_proto::v1 as pb;
 use wmunit_proto::v1::world_model_client::WorldModelClient;
 use wmunit_server::convert::decode_frames;
@@ -35,6 +36,8 @@ pub struct RolloutInput {
     pub guidance: Option<f32>,
     pub seed: u64,
     pub raw_frames: bool,
+    /// The body in the observation, when the actions are another embodiment's.
+    pub scene: Option<SceneState>,
 }
 
 /// The first frame, as a file's bytes (sent as they are; the server decodes them) or pixels.
@@ -149,6 +152,15 @@ impl Remote {
             } else {
                 pb::FrameEncoding::Png
             } as i32,
+            scene: match &input.scene {
+                Some(scene) => Some(pb::SceneBody {
+                    embodiment: Some(pb::scene_body::Embodiment::EmbodimentName(
+                        self.embodiment(&scene.embodiment)?.name.clone(),
+                    )),
+                    state: scene.state.clone(),
+                }),
+                None => None,
+            },
         })
     }
 
@@ -207,6 +219,9 @@ impl Remote {
     /// The opening message of a session from `input`'s observation, embodiment, first state,
     /// steps, guidance and seed (its actions and chunks are not used).
     pub fn session_open(&self, input: &RolloutInput) -> anyhow::Result<pb::SessionOpen> {
+        if input.scene.is_some() {
+            bail!("an Interact session has no scene body: it draws the embodiment it is driven by");
+        }
         let e = self.embodiment(&input.embodiment)?;
         Ok(pb::SessionOpen {
             observation: Some(input.observation.to_pb()),

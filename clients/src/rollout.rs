@@ -293,6 +293,7 @@ async fn run_async(args: RolloutArgs) -> anyhow::Result<()> {
         guidance: args.guidance,
         seed: args.seed,
         raw_frames: args.raw_frames,
+        scene: None,
     };
     let request = remote.request(&input)?;
     let bar = ProgressBar::with_draw_target(Some(chunks as u64), ProgressDrawTarget::stderr());

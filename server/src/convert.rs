@@ -10,7 +10,8 @@ use wmunit_proto::v1 as pb;
 use wmunit_video::Frame;
 
 use crate::engine::{
-    ChunkSpec, CondMode, EmbodimentInfo, EncodeSpec, Encoding, EngineInfo, RolloutSpec, SessionSpec,
+    ChunkSpec, CondMode, EmbodimentInfo, EncodeSpec, Encoding, EngineInfo, RolloutSpec, SceneSpec,
+    SessionSpec,
 };
 use crate::scheduler::SchedulerConfig;
 
@@ -396,6 +397,10 @@ pub fn rollout_spec(
         "[chunks, horizon, action_dim]",
         &[chunks, info.horizon, e.action_dim],
     )?;
+    let scene = match &req.scene {
+        Some(body) => Some(scene_spec(body, info, chunks)?),
+        None => None,
+    };
     let observation = decode_image(req.observation.as_ref(), info)?;
     Ok((
         RolloutSpec {
@@ -407,9 +412,32 @@ pub fn rollout_spec(
             steps: req.steps.map(|s| s as usize),
             guidance: req.guidance,
             seed: req.seed,
+            scene,
         },
         encoding,
     ))
+}
+
+/// Validates a rollout's scene body; fields are named `scene.<field>`.
+fn scene_spec(
+    body: &pb::SceneBody,
+    info: &EngineInfo,
+    chunks: usize,
+) -> Result<SceneSpec, Invalid> {
+    let (name, id) = match &body.embodiment {
+        Some(pb::scene_body::Embodiment::EmbodimentName(n)) => (Some(n.as_str()), None),
+        Some(pb::scene_body::Embodiment::EmbodimentId(i)) => (None, Some(*i)),
+        None => (None, None),
+    };
+    let e = embodiment(info, "scene.embodiment", name, id)?;
+    let state = state(e, &body.state, Some(chunks)).map_err(|err| Invalid {
+        field: format!("scene.{}", err.field),
+        ..err
+    })?;
+    Ok(SceneSpec {
+        embodiment: e.name.clone(),
+        state,
+    })
 }
 
 /// Validates an Interact session's opening message. Returns the engine's spec and the frame
@@ -613,6 +641,7 @@ mod tests {
             seed: 7,
             cond_mode: 0,
             frame_encoding: 0,
+            scene: None,
         }
     }
 
@@ -634,6 +663,56 @@ mod tests {
             (info.width as u32, info.height as u32)
         );
         assert_eq!(spec.embodiment, info.embodiments[0].name);
+    }
+
+    /// A cross-embodiment request's scene body reaches the engine, by name or id, with one
+    /// state or one per chunk; its bad fields are named under `scene.`.
+    #[test]
+    fn a_scene_body_is_validated_and_passed_on() {
+        let info = fake_info();
+        let other = &info.embodiments[1];
+        let with = |embodiment, state: Vec<f32>| {
+            let mut r = valid(&info);
+            r.scene = Some(pb::SceneBody { embodiment, state });
+            r
+        };
+        let by_id = Some(pb::scene_body::Embodiment::EmbodimentId(other.id));
+        for state in [vec![0.2; other.state_dim], vec![0.2; 2 * other.state_dim]] {
+            let (spec, _) = rollout_spec(
+                &with(by_id.clone(), state.clone()),
+                &info,
+                &Limits::default(),
+            )
+            .unwrap();
+            assert_eq!(
+                spec.scene,
+                Some(SceneSpec {
+                    embodiment: other.name.clone(),
+                    state
+                })
+            );
+        }
+        assert_eq!(
+            rollout_spec(&valid(&info), &info, &Limits::default())
+                .unwrap()
+                .0
+                .scene,
+            None
+        );
+        let name = |n: &str| Some(pb::scene_body::Embodiment::EmbodimentName(n.into()));
+        assert_eq!(
+            field_of(&with(name("robot"), vec![0.2; 3])),
+            "scene.embodiment"
+        );
+        assert_eq!(field_of(&with(None, vec![0.2; 3])), "scene.embodiment");
+        let n = other.state_dim;
+        assert_eq!(
+            field_of(&with(by_id.clone(), vec![0.2; n + 1])),
+            "scene.state"
+        );
+        let mut bad = vec![0.2; n];
+        bad[1] = f32::NAN;
+        assert_eq!(field_of(&with(by_id, bad)), "scene.state[1]");
     }
 
     #[test]

@@ -89,6 +89,16 @@ pub struct RolloutSpec {
     /// Guidance scale; `None` = the checkpoint's default.
     pub guidance: Option<f32>,
     pub seed: u64,
+    /// The body in the observation, when the actions are another embodiment's.
+    pub scene: Option<SceneSpec>,
+}
+
+/// A cross-embodiment rollout's scene: the embodiment in the observation (a name of
+/// [`EngineInfo::embodiments`]) and its raw state, `state_dim` or `[chunks, state_dim]` values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneSpec {
+    pub embodiment: String,
+    pub state: Vec<f32>,
 }
 
 /// A validated Interact opening: a rollout whose chunks arrive one at a time.

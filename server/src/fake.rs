@@ -64,6 +64,7 @@ pub fn fake_spec(chunks: usize, seed: u64) -> RolloutSpec {
         steps: None,
         guidance: None,
         seed,
+        scene: None,
     }
 }
 

@@ -83,7 +83,10 @@ impl Engine for WorldModel {
                 steps: spec.steps,
                 guidance: spec.guidance,
                 seed: spec.seed,
-                scene: None,
+                scene: spec.scene.map(|s| wm::SceneState {
+                    embodiment: s.embodiment,
+                    state: s.state,
+                }),
             },
         )
         .map_err(engine_error)

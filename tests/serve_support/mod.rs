@@ -22,9 +22,14 @@ pub struct TestServer {
 
 impl TestServer {
     pub fn start(config: ServerConfig) -> TestServer {
+        TestServer::start_with(config, CondMode::Unit)
+    }
+
+    /// [`TestServer::start`] serving a tiny checkpoint of `cond`.
+    pub fn start_with(config: ServerConfig, cond: CondMode) -> TestServer {
         let dir = tempfile::tempdir().unwrap();
         let ckpt = dir.path().join("tiny");
-        write_tiny_checkpoint(&ckpt, CondMode::Unit, 0).unwrap();
+        write_tiny_checkpoint(&ckpt, cond, 0).unwrap();
         let model = WorldModel::load(&ckpt, &burn::tensor::Device::flex()).unwrap();
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -145,6 +150,7 @@ pub fn request(info: &pb::ModelInfo, chunks: u32, seed: u64, steps: u32) -> pb::
         seed,
         cond_mode: 0,
         frame_encoding: pb::FrameEncoding::RawRgb8 as i32,
+        scene: None,
     }
 }
 
