@@ -846,6 +846,34 @@ fn train_world_models_and_run_the_demos() {
             .join("config.json")
             .exists()
     );
+    // Sinusoidal condition features added by `--init` (the model loads and reads them); a
+    // checkpoint that has them cannot change their number, nothing written.
+    let fourier = p("wm_raw_fourier");
+    assert_eq!(
+        from_init(&ae4, "raw", &wm4, &fourier, &["--frame-cond-fourier", "2"]),
+        ExitCode::SUCCESS
+    );
+    let f = WorldModel::load(Path::new(&fourier), &Device::flex()).unwrap();
+    assert_eq!(f.config.dit.frame_cond_fourier, 2);
+    assert_eq!(
+        f.config.dit.frame_cond_input(),
+        5 * 5 * wmunit_data::UNIFIED_DIM
+    );
+    assert_eq!(
+        from_init(
+            &ae4,
+            "raw",
+            &fourier,
+            &p("wm_fourier_refused"),
+            &["--frame-cond-fourier", "3"]
+        ),
+        ExitCode::FAILURE
+    );
+    assert!(
+        !Path::new(&p("wm_fourier_refused"))
+            .join("config.json")
+            .exists()
+    );
     // Every context a group latent (the 4 frames ending at the context frame), and rollouts
     // (the periodic evaluation's) continuing from the last generated latent.
     let wm4_grouped = p("wm_raw4_grouped");

@@ -11,7 +11,12 @@
 //!   actions, with the locator's own score on the dataset's frames;
 //! - the task object found in generated frames, and where, per chunk;
 //! - with a local checkpoint, the action loss gap: the held-out flow-matching loss with swapped
-//!   actions minus the loss with the own ones, at fixed τ values and fixed noise.
+//!   actions minus the loss with the own ones, at fixed τ values and fixed noise;
+//! - with a local checkpoint and `--from-truth τ₀,…`, each chunk regenerated from its own truth
+//!   noised to τ₀ (SDEdit) with its own actions: PSNR, effector and objects found, beside the
+//!   autoencoder's reconstruction (τ₀ = 1). Where the effector survives a late start and not an
+//!   early one, the model loses it deciding where things go; where it is lost even from a late
+//!   start, finishing the sample is what erases it.
 //!
 //! Every statistic is a mean over (episode, chunk) pairs with its 95% confidence interval; the
 //! paired ones (ΔPSNR, the gap, seed − swap distance) are means of per-pair differences.
@@ -27,7 +32,7 @@ use wmunit_data::{LeRobotDataset, LoadedEpisode, Registry};
 use wmunit_metrics::psnr::psnr_frame;
 use wmunit_metrics::summary::{Aggregate, Summary};
 use wmunit_model::wm::controllability::rebase;
-use wmunit_model::wm::frames::frames_to_tensor;
+use wmunit_model::wm::frames::{frames_to_tensor, tensor_to_frames};
 use wmunit_model::wm::{ChunkBatch, RolloutSpec, WorldModel};
 use wmunit_video::Frame;
 
@@ -85,6 +90,24 @@ pub struct ControllabilityArgs {
     /// Compute device for `--checkpoint`.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// With `--checkpoint`: also regenerate each chunk from its truth noised to each of these
+    /// times (comma-separated, in 0..1; 1 is data), scored like the rollouts.
+    #[arg(long, value_delimiter = ',')]
+    from_truth: Vec<f64>,
+}
+
+/// Chunks regenerated from their truth noised to `tau0` (`tau0 = 1`: the autoencoder's
+/// reconstruction of the chunk, no DiT).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FromTruth {
+    pub tau0: f64,
+    /// Against the dataset's frames, per (episode, chunk).
+    pub psnr_db: Aggregate,
+    pub effector: Option<Tracking>,
+    /// Share of the frames showing the task object where it is found.
+    pub object_found: Option<f64>,
+    /// The same per chunk.
+    pub object_found_per_chunk: Vec<Option<f64>>,
 }
 
 /// A paired difference and the two sides it comes from.
@@ -150,6 +173,9 @@ pub struct EmbodimentReport {
     pub seed_minus_swap_db: Aggregate,
     pub effector: Option<EffectorReport>,
     pub object_per_chunk: Vec<ObjectChunk>,
+    /// `--from-truth`: the autoencoder's reconstruction first, then each τ₀ asked for.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub from_truth: Vec<FromTruth>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -392,6 +418,7 @@ pub fn score_videos(
         seed_distance_db: seed_dist.aggregate(),
         seed_minus_swap_db: seed_minus_swap.aggregate(),
         effector,
+        from_truth: Vec::new(),
         object_per_chunk: if with_truth {
             objects
                 .iter()
@@ -414,6 +441,43 @@ pub fn loss_gaps(
     setup: &Setup,
     episodes: &[Episode],
 ) -> anyhow::Result<Vec<LossGap>> {
+    let (latents, own_chunks, swap_chunks) = chunk_inputs(wm, setup, episodes)?;
+    let device = wm.device().clone();
+    let [b, t, ch, lh, lw] = latents.dims();
+    let mut rng = Rng::derive(setup.seed, "controllability-gap-noise", 0);
+    let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
+        .map(|_| rng.normal() as f32)
+        .collect();
+    let noise = Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), &device);
+    GAP_TAUS
+        .iter()
+        .map(|&tau| {
+            let own = wm.chunk_losses(latents.clone(), &own_chunks, tau, noise.clone())?;
+            let swapped = wm.chunk_losses(latents.clone(), &swap_chunks, tau, noise.clone())?;
+            let (mut go, mut gs, mut gap) =
+                (Summary::default(), Summary::default(), Summary::default());
+            for (o, s) in own.iter().zip(&swapped) {
+                go.add(*o);
+                gs.add(*s);
+                gap.add(s - o);
+            }
+            Ok(LossGap {
+                tau,
+                gap: gap.aggregate(),
+                own: go.aggregate(),
+                swapped: gs.aggregate(),
+            })
+        })
+        .collect()
+}
+
+/// Every (episode, chunk)'s latents `[n·k, 1 + L, C, h, w]` (episode-major, its frames encoded
+/// as training sees them) and its conditions with the own and with the swapped actions.
+fn chunk_inputs(
+    wm: &WorldModel,
+    setup: &Setup,
+    episodes: &[Episode],
+) -> anyhow::Result<(Tensor<5>, ChunkBatch, ChunkBatch)> {
     let n = episodes.len();
     let (h, k) = (setup.horizon, setup.chunks);
     let norm = wm.normalizer(setup.embodiment)?;
@@ -444,30 +508,71 @@ pub fn loss_gaps(
             }
         }
     }
-    let latents = Tensor::cat(latents, 0);
+    Ok((Tensor::cat(latents, 0), own_chunks, swap_chunks))
+}
+
+/// `--from-truth`: every (episode, chunk) regenerated from its truth noised to each `tau0` (and
+/// decoded as it is, τ₀ = 1, first), scored against the dataset's frames.
+pub fn from_truth(
+    wm: &WorldModel,
+    setup: &Setup,
+    episodes: &[Episode],
+    taus: &[f64],
+) -> anyhow::Result<Vec<FromTruth>> {
+    if let Some(t) = taus.iter().find(|t| !(0.0..1.0).contains(*t)) {
+        bail!("--from-truth: expected times in 0..1 (1 is the data itself), got {t}");
+    }
+    let (h, k) = (setup.horizon, setup.chunks);
+    let (latents, own_chunks, _) = chunk_inputs(wm, setup, episodes)?;
+    let device = wm.device().clone();
     let [b, t, ch, lh, lw] = latents.dims();
-    let mut rng = Rng::derive(setup.seed, "controllability-gap-noise", 0);
+    let mut rng = Rng::derive(setup.seed, "controllability-from-truth-noise", 0);
     let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
         .map(|_| rng.normal() as f32)
         .collect();
     let noise = Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), &device);
-    GAP_TAUS
-        .iter()
-        .map(|&tau| {
-            let own = wm.chunk_losses(latents.clone(), &own_chunks, tau, noise.clone())?;
-            let swapped = wm.chunk_losses(latents.clone(), &swap_chunks, tau, noise.clone())?;
-            let (mut go, mut gs, mut gap) =
-                (Summary::default(), Summary::default(), Summary::default());
-            for (o, s) in own.iter().zip(&swapped) {
-                go.add(*o);
-                gs.add(*s);
-                gap.add(s - o);
+    std::iter::once(1.0)
+        .chain(taus.iter().copied())
+        .map(|tau0| {
+            let regenerated =
+                wm.regenerate_chunks(latents.clone(), &own_chunks, tau0, noise.clone())?;
+            let (mut psnr, mut track) = (Summary::default(), TrackingSum::default());
+            let mut objects = vec![ObjectSum::default(); k];
+            for (e, ep) in episodes.iter().enumerate() {
+                for (c, chunk_objects) in objects.iter_mut().enumerate() {
+                    let z =
+                        regenerated
+                            .clone()
+                            .narrow(0, e * k + c, 1)
+                            .reshape([t - 1, ch, lh, lw]);
+                    let frames = tensor_to_frames(wm.autoencoder.decode_frames(z))?;
+                    let truth = &ep.frames[1 + c * h..1 + (c + 1) * h];
+                    psnr.add(mean_psnr(truth, &frames));
+                    let Some(tt) = &ep.truth else { continue };
+                    for (i, frame) in frames.iter().enumerate() {
+                        let f = 1 + c * h + i;
+                        track.add(frame, tt, f);
+                        if centroid(&ep.frames[f], tt.colour).is_some() {
+                            chunk_objects.frames += 1;
+                            if centroid(frame, tt.colour).is_some() {
+                                chunk_objects.found += 1;
+                            }
+                        }
+                    }
+                }
             }
-            Ok(LossGap {
-                tau,
-                gap: gap.aggregate(),
-                own: go.aggregate(),
-                swapped: gs.aggregate(),
+            let with_truth = episodes.iter().any(|e| e.truth.is_some());
+            let share =
+                |found: usize, frames: usize| (frames > 0).then(|| found as f64 / frames as f64);
+            Ok(FromTruth {
+                tau0,
+                psnr_db: psnr.aggregate(),
+                effector: with_truth.then(|| track.finish()),
+                object_found: share(
+                    objects.iter().map(|o| o.found).sum(),
+                    objects.iter().map(|o| o.frames).sum(),
+                ),
+                object_found_per_chunk: objects.iter().map(|o| share(o.found, o.frames)).collect(),
             })
         })
         .collect()
@@ -537,6 +642,9 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give --checkpoint or --server"),
     };
+    if !args.from_truth.is_empty() && !matches!(generator, Generator::Local(_)) {
+        bail!("--from-truth needs --checkpoint: it runs the network on noised true latents");
+    }
     let info = generator.info()?;
     let horizon = info.horizon;
     let mut report = ControllabilityReport {
@@ -588,6 +696,9 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
         let mut r = score_videos(&setup, &episodes, |specs| generator.rollout(specs))?;
         if let Generator::Local(wm) = &generator {
             r.loss_gap = loss_gaps(wm, &setup, &episodes)?;
+            if !args.from_truth.is_empty() {
+                r.from_truth = from_truth(wm, &setup, &episodes, &args.from_truth)?;
+            }
         }
         r.dataset = path.display().to_string();
         print_summary(&r);
@@ -643,6 +754,23 @@ fn print_summary(r: &EmbodimentReport) {
             o.found.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
             o.frames,
             o.error_px.map_or("-".into(), |e| format!("{e:.2} px"))
+        );
+    }
+    for f in &r.from_truth {
+        let what = if f.tau0 >= 1.0 {
+            "the autoencoder alone (τ₀ 1)".to_string()
+        } else {
+            format!("regenerated from the truth at τ₀ {}", f.tau0)
+        };
+        let pct = |o: Option<f64>| o.map_or("-".into(), |o| format!("{:.1}%", 100.0 * o));
+        let chunks: Vec<String> = f.object_found_per_chunk.iter().map(|o| pct(*o)).collect();
+        eprintln!(
+            "    {what}: PSNR {:.2} ± {:.2} dB, effector found {}, object found {} (per chunk {})",
+            f.psnr_db.mean,
+            f.psnr_db.ci95,
+            pct(f.effector.as_ref().map(|e| e.found)),
+            pct(f.object_found),
+            chunks.join(" / ")
         );
     }
 }
@@ -776,5 +904,70 @@ mod tests {
         })
         .unwrap_err();
         assert!(e.to_string().contains("expected 9 of 8"), "{e}");
+    }
+
+    /// `--from-truth` on a tiny model: the autoencoder's own reconstruction comes first and
+    /// scores what decoding the chunk's true latents scores, then each τ₀ asked for; times
+    /// outside 0..1 are refused.
+    #[test]
+    fn regenerating_from_the_truth_starts_with_the_autoencoder() {
+        use burn::tensor::Device;
+        use wmunit_model::wm::CondMode;
+        use wmunit_model::wm::tiny::tiny_model;
+        let wm = tiny_model(CondMode::Raw, &Device::flex()).unwrap();
+        let info = wm.info().clone();
+        let e = info
+            .embodiments
+            .iter()
+            .find(|e| e.name == "tabletop_human")
+            .unwrap();
+        let h = info.horizon;
+        let frame = |t: usize| {
+            Frame::from_fn(32, 32, |x, y| {
+                image::Rgb([(x * 8) as u8, (y * 8 + t as u32 * 5) as u8, 90])
+            })
+        };
+        let len = h + 1;
+        let eps: Vec<Episode> = (0..2)
+            .map(|k| Episode {
+                frames: (0..len).map(|t| frame(t + k)).collect(),
+                states: vec![0.1 * k as f32; len * e.state_dim],
+                actions: vec![0.2; len * e.action_dim],
+                truth: None,
+            })
+            .collect();
+        let setup = Setup {
+            embodiment: "tabletop_human",
+            state_dim: e.state_dim,
+            action_dim: e.action_dim,
+            horizon: h,
+            chunks: 1,
+            seed: 0,
+            steps: None,
+            guidance: None,
+        };
+        let rows = from_truth(&wm, &setup, &eps, &[0.5]).unwrap();
+        assert_eq!(
+            rows.iter().map(|r| r.tau0).collect::<Vec<_>>(),
+            vec![1.0, 0.5]
+        );
+        let device = wm.device().clone();
+        let mut direct = Summary::default();
+        for ep in &eps {
+            let clip: Vec<&Frame> = ep.frames.iter().collect();
+            let z = wm
+                .autoencoder
+                .encode(frames_to_tensor(&clip, &device).unsqueeze_dim(0));
+            let [_, t, c, lh, lw] = z.dims();
+            let future = z.narrow(1, 1, t - 1).reshape([t - 1, c, lh, lw]);
+            let frames = tensor_to_frames(wm.autoencoder.decode_frames(future)).unwrap();
+            direct.add(mean_psnr(&ep.frames[1..], &frames));
+        }
+        assert!((rows[0].psnr_db.mean - direct.aggregate().mean).abs() < 1e-9);
+        assert_ne!(rows[1].psnr_db.mean, rows[0].psnr_db.mean);
+        for bad in [1.0, -0.1, f64::NAN] {
+            let err = from_truth(&wm, &setup, &eps, &[bad]).unwrap_err();
+            assert!(err.to_string().contains("--from-truth"), "{err}");
+        }
     }
 }

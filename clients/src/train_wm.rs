@@ -159,6 +159,12 @@ pub struct WmArgs {
     /// `--init` keeps the checkpoint's choice.
     #[arg(long, action = clap::ArgAction::Set)]
     position_input: Option<bool>,
+    /// Octaves of sinusoidal features of the per-frame condition (`sin` and `cos` of `2^k·π·c`,
+    /// k < K, beside each value `c`), so the condition MLP resolves small differences of pose.
+    /// A new model's choice (default 0); with `--init`, added to a checkpoint without them
+    /// (the new features start unread, so it starts as the checkpoint).
+    #[arg(long)]
+    frame_cond_fourier: Option<usize>,
     /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
     /// its change from the context relative to the sample's mean change (0 = plain loss).
     #[arg(long)]
@@ -859,6 +865,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                         0
                     },
                     cond_bottleneck: args.cond_bottleneck.unwrap_or(0),
+                    frame_cond_fourier: args.frame_cond_fourier.unwrap_or(0),
                 },
                 height: h as usize,
                 width: w as usize,
@@ -1057,6 +1064,21 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         config.dit.depth = depth;
     }
+    // Sinusoidal condition features can be added to an `--init` checkpoint read without them
+    // ([`Dit::with_fourier`], after any reshaping of its condition), not changed once it has them.
+    let source_fourier = config.dit.frame_cond_fourier;
+    let adds_fourier = match args.frame_cond_fourier.filter(|&k| k != source_fourier) {
+        Some(k) if source_fourier == 0 && config.dit.frame_cond_dim > 0 => {
+            config.dit.frame_cond_fourier = k;
+            Some(k)
+        }
+        Some(k) => bail!(
+            "--init {} reads its per-frame condition with {source_fourier} octaves of {} values; --frame-cond-fourier {k} can only add octaves to one read without them",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            config.dit.frame_cond_dim
+        ),
+        None => None,
+    };
     // An `--init` `raw` checkpoint made on an autoencoder of another temporal factor reads
     // another number of actions per latent frame: regrouped after loading
     // ([`Dit::regroup_frame_actions`]). The tokenizer modes' conditions cannot move.
@@ -1073,6 +1095,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             }
             regroups_from = Some(source_factor);
         }
+    }
+    if source_fourier > 0 && (regroups_from.is_some() || splits_frame_embed) {
+        bail!(
+            "--init {} reads its condition with sinusoidal features: its condition cannot be regrouped or split per frame",
+            args.init.as_deref().unwrap_or(Path::new("")).display()
+        );
     }
     let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
     if regroups_from.is_some() {
@@ -1137,11 +1165,17 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         let widens = source_channels != config.dit.latent_channels;
         let deepens = source_depth != config.dit.depth;
-        if splits_frame_embed || widens || deepens || regroups_from.is_some() {
+        if splits_frame_embed
+            || widens
+            || deepens
+            || regroups_from.is_some()
+            || adds_fourier.is_some()
+        {
             model = DitConfig {
                 frame_cond_dim: unsplit_frame_cond_dim,
                 latent_channels: source_channels,
                 depth: source_depth,
+                frame_cond_fourier: source_fourier,
                 ..config.dit.clone()
             }
             .init(&device);
@@ -1171,6 +1205,12 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             eprintln!(
                 "deepened from {source_depth} to {} blocks (the new ones start as the identity)",
                 config.dit.depth
+            );
+        }
+        if let Some(k) = adds_fourier {
+            model = model.with_fourier(k)?;
+            eprintln!(
+                "its per-frame condition read with {k} octaves of sinusoidal features (starting unread)"
             );
         }
         if let Some((name, _)) = loaded

@@ -184,6 +184,7 @@ impl Toy {
             position_input: false,
             readout_dim: 0,
             cond_bottleneck: 0,
+            frame_cond_fourier: 0,
         }
     }
 

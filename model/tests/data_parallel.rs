@@ -41,6 +41,7 @@ fn config() -> DitConfig {
         position_input: false,
         readout_dim: 0,
         cond_bottleneck: 0,
+        frame_cond_fourier: 0,
     }
 }
 

@@ -446,3 +446,48 @@ fn a_cross_embodiment_rollout_reads_the_scene_state() {
         assert_eq!(field(e), want, "{msg}");
     }
 }
+
+/// A chunk regenerated from its truth: at τ₀ = 1 it is the truth, from any earlier time a
+/// deterministic sample that moves further from the truth the earlier it starts; batch sizes
+/// that do not match are refused.
+#[test]
+fn chunks_regenerate_from_their_truth() {
+    use burn::tensor::{Distribution, Tensor};
+    use wmunit_model::wm::ChunkBatch;
+    let device = Device::flex();
+    let wm = tiny_model(CondMode::Raw, &device).unwrap();
+    let info = wm.info().clone();
+    let (c, h, w) = wm.latent_shape();
+    let l = wm.latent_frames();
+    let norm = wm.normalizer("tabletop_human").unwrap();
+    let one = spec(&wm, "tabletop_human", 1, 3);
+    let (state, actions) = wm.unify(norm, &one.state, &one.actions).unwrap();
+    let mut chunks = ChunkBatch::new(info.horizon, wm.autoencoder.temporal_factor());
+    chunks.push(&actions, &state, norm.embodiment_id);
+    chunks.push(&actions, &state, norm.embodiment_id);
+    let latents = Tensor::<5>::random([2, 1 + l, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let noise = Tensor::<5>::random([2, l, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let truth = latents.clone().narrow(1, 1, l);
+    let at = |tau0: f64| {
+        wm.regenerate_chunks(latents.clone(), &chunks, tau0, noise.clone())
+            .unwrap()
+    };
+    let dist = |x: Tensor<5>| f64::from((x - truth.clone()).abs().mean().into_scalar::<f32>());
+    assert_eq!(at(1.0).into_data(), truth.clone().into_data());
+    assert_eq!(at(0.5).into_data(), at(0.5).into_data(), "deterministic");
+    let (late, early) = (dist(at(0.95)), dist(at(0.0)));
+    assert!(
+        late > 0.0 && late < early,
+        "from 0.95: {late}, from 0: {early}"
+    );
+    let mut short = ChunkBatch::new(info.horizon, wm.autoencoder.temporal_factor());
+    short.push(&actions, &state, norm.embodiment_id);
+    assert!(
+        wm.regenerate_chunks(latents.clone(), &short, 0.5, noise.clone())
+            .is_err()
+    );
+    let e = wm
+        .regenerate_chunks(latents, &chunks, 1.5, noise)
+        .unwrap_err();
+    assert_eq!(field(e), "tau0");
+}

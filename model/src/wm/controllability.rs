@@ -1,7 +1,9 @@
 //! What measuring action following needs from the engine: counterfactual actions that keep a
 //! chunk's start pose, and held-out flow-matching losses per chunk at a fixed τ and fixed noise
 //! (the action loss gap compares them with the chunk's own actions and with swapped ones; if
-//! the gap is zero, nothing at sampling time can make the model follow its actions).
+//! the gap is zero, nothing at sampling time can make the model follow its actions), and chunks
+//! regenerated from their own truth noised part-way (how much of what the autoencoder keeps the
+//! DiT keeps when it only finishes a sample).
 
 use burn::tensor::{Tensor, TensorData};
 
@@ -98,6 +100,66 @@ impl WorldModel {
             .try_into_vec_as::<f32>()
             .map_err(|e| WmError::Internal(format!("{e:?}")))?;
         Ok(v.into_iter().map(f64::from).collect())
+    }
+
+    /// Each chunk's future latents regenerated from its truth noised to `tau0`: `latents
+    /// [B, 1 + L, C, h, w]` clean as in [`WorldModel::chunk_losses`], the future interpolated
+    /// to `τ₀·X + (1 − τ₀)·noise` and integrated to τ = 1 by the checkpoint's sampler with the
+    /// chunks' own conditions (no guidance). `tau0 = 1` returns the truth; `tau0 = 0` a sample
+    /// from pure noise, as a rollout's first chunk draws it. Returns `[B, L, C, h, w]`.
+    pub fn regenerate_chunks(
+        &self,
+        latents: Tensor<5>,
+        chunks: &ChunkBatch,
+        tau0: f64,
+        noise: Tensor<5>,
+    ) -> Result<Tensor<5>, WmError> {
+        let [b, t, ..] = latents.dims();
+        let l = t - 1;
+        if chunks.len() != b || noise.dims()[0] != b || noise.dims()[1] != l {
+            return Err(WmError::Internal(format!(
+                "{} chunks, latents {:?}, noise {:?}",
+                chunks.len(),
+                latents.dims(),
+                noise.dims()
+            )));
+        }
+        if !(0.0..=1.0).contains(&tau0) {
+            return Err(WmError::invalid(
+                "tau0",
+                format!("a time in 0..=1, got {tau0}"),
+            ));
+        }
+        let device = self.device().clone();
+        let cond = self.config.cond.condition(
+            self.tokenizer.as_ref(),
+            &self.config.unit_features,
+            chunks,
+            &vec![true; b],
+            &device,
+        )?;
+        let sigma = self.config.context_noise;
+        let mut x0 = latents.clone().narrow(1, 0, 1);
+        if sigma > 0.0 {
+            let mut rng = wmunit_data::rng::Rng::derive(0, "regenerate-context-noise", 0);
+            let shape = x0.dims();
+            let n: usize = shape.iter().product();
+            let eps: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+            let eps = Tensor::<5>::from_data(TensorData::new(eps, shape), &device);
+            x0 = x0 * (1.0 - sigma) + eps * sigma;
+        }
+        let future = latents.narrow(1, 1, l);
+        let taus = Tensor::<1>::from_data(TensorData::new(vec![tau0 as f32; b], [b]), &device);
+        let start = interpolate(future, noise, taus);
+        let velocity = |x: Tensor<5>, tau: f64| {
+            self.dit_forward(
+                Tensor::cat(vec![x0.clone(), x], 1),
+                frame_times_from(&vec![1.0 - sigma; b], &vec![tau; b], l, &device),
+                &cond,
+            )
+            .narrow(1, 1, l)
+        };
+        Ok(self.config.sampler.sample_from(start, tau0, velocity))
     }
 }
 

@@ -66,6 +66,13 @@ pub struct DitConfig {
     /// actions, as `raw` sees its actions. The kernel folds the map into the MLP's first layer.
     #[serde(default)]
     pub cond_bottleneck: usize,
+    /// Octaves of sinusoidal features of the per-frame condition (0 = its values only): each
+    /// value `c` is read with `sin(2^k·π·c)` and `cos(2^k·π·c)`, k < this, beside it, so the
+    /// condition MLP can resolve small differences of pose, which a ReLU-like MLP of the plain
+    /// values learns slowly (spectral bias; NeRF's positional encoding). Added to a trained
+    /// checkpoint ([`Dit::with_fourier`]) the new features start unread.
+    #[serde(default)]
+    pub frame_cond_fourier: usize,
 }
 
 fn four() -> usize {
@@ -181,8 +188,14 @@ impl DitConfig {
         if self.cond_bottleneck > 0 {
             self.cond_bottleneck
         } else {
-            self.frame_cond_dim
+            self.frame_cond_input()
         }
+    }
+
+    /// Width of the per-frame condition as the network's first layer reads it: its values and
+    /// their [`DitConfig::frame_cond_fourier`] features.
+    pub fn frame_cond_input(&self) -> usize {
+        self.frame_cond_dim * (1 + 2 * self.frame_cond_fourier)
     }
 
     pub fn patch_dim(&self) -> usize {
@@ -214,8 +227,9 @@ impl DitConfig {
                 .position_input
                 .then(|| zero_linear(POSITION_FEATURES, d, device)),
             time_embed: Mlp::new(TIME_FEATURES, d, d, device),
-            bottleneck: (self.frame_cond_dim > 0 && self.cond_bottleneck > 0)
-                .then(|| LinearConfig::new(self.frame_cond_dim, self.cond_bottleneck).init(device)),
+            bottleneck: (self.frame_cond_dim > 0 && self.cond_bottleneck > 0).then(|| {
+                LinearConfig::new(self.frame_cond_input(), self.cond_bottleneck).init(device)
+            }),
             frame_embed: (self.frame_cond_dim > 0)
                 .then(|| Mlp::new(self.frame_embed_input(), d, d, device)),
             readout: (self.frame_cond_dim > 0 && self.readout_dim > 0).then(|| {
@@ -297,6 +311,21 @@ pub fn patchify(x: Tensor<5>, p: usize) -> Tensor<3> {
     x.reshape([b, t, c, hp, p, wp, p])
         .permute([0, 1, 3, 5, 2, 4, 6])
         .reshape([b, t * hp * wp, c * p * p])
+}
+
+/// `x [B, T, W]` with its sinusoidal features after it: `[x, sin(π·x), cos(π·x), sin(2π·x),
+/// cos(2π·x), …]`, `octaves` pairs ([`DitConfig::frame_cond_fourier`]); `x` itself for 0.
+pub fn fourier_features(x: Tensor<3>, octaves: usize) -> Tensor<3> {
+    if octaves == 0 {
+        return x;
+    }
+    let mut parts = vec![x.clone()];
+    for k in 0..octaves {
+        let scaled = x.clone() * (std::f64::consts::PI * (1u64 << k) as f64);
+        parts.push(scaled.clone().sin());
+        parts.push(scaled.cos());
+    }
+    Tensor::cat(parts, 2)
 }
 
 /// The inverse of [`patchify`].
@@ -525,6 +554,12 @@ impl Dit {
     /// fit's K-value code of them.
     pub fn with_bottleneck_fit(mut self, fit: &ReducedRank) -> Result<Dit, WmError> {
         let cfg = &self.config;
+        if cfg.frame_cond_fourier > 0 {
+            return Err(WmError::invalid(
+                "bottleneck fit",
+                "a DiT reading the plain values of its condition (the fit is linear in them)",
+            ));
+        }
         let expected = (cfg.frame_cond_dim, cfg.cond_bottleneck, cfg.readout_dim);
         let (Some(bottleneck), Some(readout)) = (&mut self.bottleneck, &mut self.readout) else {
             return Err(WmError::invalid(
@@ -565,10 +600,40 @@ impl Dit {
     /// Each frame's condition through the bottleneck, `[B, T, cond_bottleneck]`; the condition
     /// itself without one.
     fn bottlenecked(&self, per_frame: &Tensor<3>) -> Tensor<3> {
+        let features = fourier_features(per_frame.clone(), self.config.frame_cond_fourier);
         match &self.bottleneck {
-            Some(b) => b.forward(per_frame.clone()),
-            None => per_frame.clone(),
+            Some(b) => b.forward(features),
+            None => features,
         }
+    }
+
+    /// The same network reading its per-frame condition with `octaves` of sinusoidal features
+    /// ([`DitConfig::frame_cond_fourier`]) where it read its values only: the first layer that
+    /// reads the condition gets zero weights for the new features, so the function is unchanged
+    /// until training gives them weight.
+    pub fn with_fourier(mut self, octaves: usize) -> Result<Dit, WmError> {
+        if self.config.frame_cond_fourier != 0 || self.config.frame_cond_dim == 0 {
+            return Err(WmError::invalid(
+                "frame_cond_fourier",
+                format!(
+                    "a DiT reading the plain values of a per-frame condition; this one reads {} values with {} octaves",
+                    self.config.frame_cond_dim, self.config.frame_cond_fourier
+                ),
+            ));
+        }
+        let first = match (&mut self.bottleneck, &mut self.frame_embed) {
+            (Some(b), _) => b,
+            (None, Some(mlp)) => &mut mlp.fc1,
+            (None, None) => unreachable!("a per-frame condition has an MLP"),
+        };
+        let w = first.weight.val();
+        let [rows, out] = w.dims();
+        let device = w.device();
+        let w = Tensor::<2>::from_data(w.into_data(), &device);
+        let zeros = Tensor::<2>::zeros([2 * octaves * rows, out], &device);
+        first.weight = Param::from_tensor(Tensor::cat(vec![w, zeros], 0));
+        self.config.frame_cond_fourier = octaves;
+        Ok(self)
     }
 
     /// Each frame's condition embedding `MLP(B·c_t)` `[B, T, D]`, added to its time embedding.
@@ -666,7 +731,76 @@ mod tests {
             position_input: false,
             readout_dim: 0,
             cond_bottleneck: 0,
+            frame_cond_fourier: 0,
         }
+    }
+
+    /// Sinusoidal condition features added to a trained DiT leave its function as it was (the
+    /// new weights start at zero) and then reach the output once given weight; a DiT that has
+    /// them already, or no per-frame condition, is refused.
+    #[test]
+    fn fourier_features_start_unread_and_then_count() {
+        let device = Device::flex();
+        for bottleneck in [0, 3] {
+            let cfg = DitConfig {
+                cond_bottleneck: bottleneck,
+                ..tiny(0, 5)
+            };
+            let mut dit = cfg.init(&device);
+            open_gates(&mut dit, &device);
+            let x = Tensor::<5>::random([2, 3, 4, 4, 6], Distribution::Normal(0.0, 1.0), &device);
+            let tau = Tensor::<2>::random([2, 3], Distribution::Uniform(0.0, 1.0), &device);
+            let cond = DitCondition {
+                context: None,
+                per_frame: Some(Tensor::random(
+                    [2, 3, 5],
+                    Distribution::Normal(0.0, 1.0),
+                    &device,
+                )),
+            };
+            let before = dit.forward(x.clone(), tau.clone(), &cond);
+            let mut wide = dit.with_fourier(3).unwrap();
+            assert_eq!(wide.config.frame_cond_input(), 5 * 7);
+            let after = wide.forward(x.clone(), tau.clone(), &cond);
+            assert_eq!(
+                before.clone().into_data(),
+                after.into_data(),
+                "bottleneck {bottleneck}"
+            );
+            let first = match (&mut wide.bottleneck, &mut wide.frame_embed) {
+                (Some(b), _) => b,
+                (_, Some(m)) => &mut m.fc1,
+                _ => unreachable!(),
+            };
+            let [rows, out] = first.weight.val().dims();
+            first.weight = Param::from_tensor(Tensor::random(
+                [rows, out],
+                Distribution::Normal(0.0, 0.5),
+                &device,
+            ));
+            let moved = wide.forward(x.clone(), tau.clone(), &cond);
+            assert_ne!(before.into_data(), moved.into_data());
+            assert!(wide.with_fourier(2).is_err(), "already has octaves");
+        }
+        assert!(
+            tiny(4, 0).init(&device).with_fourier(2).is_err(),
+            "no per-frame condition"
+        );
+        // The features: the values, then sin and cos of π·2^k times them.
+        let v = Tensor::<3>::from_floats([[[0.25f32]]], &device);
+        let f: Vec<f32> = fourier_features(v, 2).into_data().try_into_vec().unwrap();
+        let pi = std::f32::consts::PI;
+        let want = [
+            0.25,
+            (pi / 4.0).sin(),
+            (pi / 4.0).cos(),
+            (pi / 2.0).sin(),
+            (pi / 2.0).cos(),
+        ];
+        assert!(
+            f.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{f:?}"
+        );
     }
 
     /// Re-draws the zero-started AdaLN-Zero gates and output layer of a `tiny` DiT, so the

@@ -122,19 +122,24 @@ impl Dit {
     }
 }
 
-/// [`Dit::forward`] on the kernel: `x [B, T, C, h, w]`, `tau [B, T]` → the velocity. `None` when a
-/// tensor cannot be read as f32 (the caller then uses the burn forward).
+/// [`Dit::forward`] on the kernel: `x [B, T, C, h, w]`, `tau [B, T]` → the velocity, the
+/// per-frame condition read with `fourier` octaves of sinusoidal features (the DiT's
+/// [`super::dit::DitConfig::frame_cond_fourier`]). `None` when a tensor cannot be read as f32
+/// (the caller then uses the burn forward).
 pub fn forward(
     kernel: &CpuDit,
     x: Tensor<5>,
     tau: Tensor<2>,
     cond: &DitCondition,
+    fourier: usize,
 ) -> Option<Tensor<5>> {
     let shape = x.dims();
     let [b, t, _, h, w] = shape;
     let read = |x: &Tensor<3>| x.clone().into_data().try_into_vec::<f32>().ok();
     let context = optional(&cond.context, read)?;
-    let per_frame = optional(&cond.per_frame, read)?;
+    let per_frame = optional(&cond.per_frame, |f| {
+        read(&super::dit::fourier_features(f.clone(), fourier))
+    })?;
     let device = x.device();
     let latents = x.into_data().try_into_vec::<f32>().ok()?;
     let times = tau.into_data().try_into_vec::<f32>().ok()?;
@@ -176,12 +181,21 @@ mod tests {
     #[test]
     fn equals_burns_forward() {
         let device = Device::flex();
-        for (context_dim, frame_cond_dim, context_input, position_input, cond_bottleneck) in [
-            (6, 0, false, false, 0),
-            (0, 5, false, false, 0),
-            (6, 5, false, true, 0),
-            (0, 5, true, true, 0),
-            (0, 7, false, false, 3),
+        for (
+            context_dim,
+            frame_cond_dim,
+            context_input,
+            position_input,
+            cond_bottleneck,
+            fourier,
+        ) in [
+            (6, 0, false, false, 0, 0),
+            (0, 5, false, false, 0, 0),
+            (6, 5, false, true, 0, 0),
+            (0, 5, true, true, 0, 0),
+            (0, 7, false, false, 3, 0),
+            (0, 5, false, false, 0, 3),
+            (0, 7, false, false, 3, 2),
         ] {
             let cfg = DitConfig {
                 latent_channels: 4,
@@ -197,6 +211,7 @@ mod tests {
                 position_input,
                 readout_dim: 0,
                 cond_bottleneck,
+                frame_cond_fourier: fourier,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -221,7 +236,7 @@ mod tests {
                     .num_threads(threads)
                     .build()
                     .expect("a thread pool");
-                pool.install(|| forward(&kernel, x.clone(), tau.clone(), &cond))
+                pool.install(|| forward(&kernel, x.clone(), tau.clone(), &cond, fourier))
                     .expect("f32 tensors")
             };
             let got = on(2);
@@ -258,6 +273,7 @@ mod tests {
             position_input: false,
             readout_dim: 0,
             cond_bottleneck: 0,
+            frame_cond_fourier: 0,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

@@ -450,7 +450,13 @@ impl WorldModel {
     /// kernel where it was built, burn's forward otherwise (equal within float rounding).
     pub fn dit_forward(&self, x: Tensor<5>, tau: Tensor<2>, cond: &DitCondition) -> Tensor<5> {
         if let Some(kernel) = &self.dit_kernel
-            && let Some(v) = dit_cpu::forward(kernel, x.clone(), tau.clone(), cond)
+            && let Some(v) = dit_cpu::forward(
+                kernel,
+                x.clone(),
+                tau.clone(),
+                cond,
+                self.dit.config.frame_cond_fourier,
+            )
         {
             return v;
         }

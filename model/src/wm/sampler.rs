@@ -35,10 +35,22 @@ impl SamplerConfig {
     pub fn sample<const D: usize>(
         &self,
         noise: Tensor<D>,
+        velocity: impl FnMut(Tensor<D>, f64) -> Tensor<D>,
+    ) -> Tensor<D> {
+        self.sample_from(noise, 0.0, velocity)
+    }
+
+    /// Integrates from `x` at `tau0` to τ = 1 on the grid's times after `tau0` (SDEdit: a
+    /// partly noised sample finished by the model; `tau0 = 0` is [`SamplerConfig::sample`]).
+    pub fn sample_from<const D: usize>(
+        &self,
+        x: Tensor<D>,
+        tau0: f64,
         mut velocity: impl FnMut(Tensor<D>, f64) -> Tensor<D>,
     ) -> Tensor<D> {
-        let grid = self.grid();
-        let mut x = noise;
+        let mut grid = vec![tau0];
+        grid.extend(self.grid().into_iter().filter(|&t| t > tau0));
+        let mut x = x;
         for w in grid.windows(2) {
             let (t0, t1) = (w[0], w[1]);
             let dt = t1 - t0;
@@ -102,6 +114,38 @@ mod tests {
                 assert!(err < 1e-5, "{method:?} shift {shift}: {err}");
             }
         }
+    }
+
+    /// Started part-way, the sampler visits only the grid's later times, and under the exact
+    /// field it reaches the data from any start; at τ₀ = 1 it returns its input.
+    #[test]
+    fn sampling_from_a_later_time_takes_the_later_steps() {
+        let device = Device::flex();
+        let target = Tensor::<2>::from_floats([[0.5, -1.0]], &device);
+        let cfg = SamplerConfig {
+            method: Method::Euler,
+            steps: 4,
+            shift: 3.0,
+        };
+        let grid = cfg.grid();
+        for tau0 in [0.0, 0.3, grid[2], 0.97] {
+            let start = Tensor::<2>::from_floats([[2.0, 2.0]], &device);
+            let mut times = Vec::new();
+            let mut field = to_point(target.clone());
+            let out = cfg.sample_from(start, tau0, |x, t| {
+                times.push(t);
+                field(x, t)
+            });
+            let want: Vec<f64> = std::iter::once(tau0)
+                .chain(grid.iter().copied().filter(|&t| t > tau0 && t < 1.0))
+                .collect();
+            assert_eq!(times, want, "τ₀ {tau0}");
+            let err = (out - target.clone()).abs().max().into_scalar::<f32>();
+            assert!(err < 1e-5, "τ₀ {tau0}: {err}");
+        }
+        let x = Tensor::<2>::from_floats([[3.0, 4.0]], &device);
+        let same = cfg.sample_from(x.clone(), 1.0, |_, _| panic!("no step at τ₀ = 1"));
+        assert_eq!(same.into_data(), x.into_data());
     }
 
     #[test]

@@ -108,6 +108,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             position_input: false,
             readout_dim: 0,
             cond_bottleneck: 0,
+            frame_cond_fourier: 0,
         },
         height: 32,
         width: 32,
