@@ -159,7 +159,7 @@ pub struct WmArgs {
     /// `--init` keeps the checkpoint's choice.
     #[arg(long, action = clap::ArgAction::Set)]
     position_input: Option<bool>,
-    /// Octaves of sinusoidal features of the per-frame condition (`sin` and `cos` of `2^k·π·c`,
+    /// Octaves of sinusoidal features of the per-frame condition (`sin` and `cos − 1` of `2^k·π·c`,
     /// k < K, beside each value `c`), so the condition MLP resolves small differences of pose.
     /// A new model's choice (default 0); with `--init`, added to a checkpoint without them
     /// (the new features start unread, so it starts as the checkpoint).

@@ -67,7 +67,7 @@ pub struct DitConfig {
     #[serde(default)]
     pub cond_bottleneck: usize,
     /// Octaves of sinusoidal features of the per-frame condition (0 = its values only): each
-    /// value `c` is read with `sin(2^k·π·c)` and `cos(2^k·π·c)`, k < this, beside it, so the
+    /// value `c` is read with `sin(2^k·π·c)` and `cos(2^k·π·c) − 1`, k < this, beside it, so the
     /// condition MLP can resolve small differences of pose, which a ReLU-like MLP of the plain
     /// values learns slowly (spectral bias; NeRF's positional encoding). Added to a trained
     /// checkpoint ([`Dit::with_fourier`]) the new features start unread.
@@ -313,8 +313,11 @@ pub fn patchify(x: Tensor<5>, p: usize) -> Tensor<3> {
         .reshape([b, t * hp * wp, c * p * p])
 }
 
-/// `x [B, T, W]` with its sinusoidal features after it: `[x, sin(π·x), cos(π·x), sin(2π·x),
-/// cos(2π·x), …]`, `octaves` pairs ([`DitConfig::frame_cond_fourier`]); `x` itself for 0.
+/// `x [B, T, W]` with its sinusoidal features after it: `[x, sin(π·x), cos(π·x) − 1,
+/// sin(2π·x), cos(2π·x) − 1, …]`, `octaves` pairs ([`DitConfig::frame_cond_fourier`]); `x`
+/// itself for 0. Every feature is 0 where the value is 0, so a padded dimension of the unified
+/// layout adds nothing (with `cos` alone its constant 1s would be hundreds of copies of a bias,
+/// which AdamW moves hundreds of times as fast as one).
 pub fn fourier_features(x: Tensor<3>, octaves: usize) -> Tensor<3> {
     if octaves == 0 {
         return x;
@@ -323,7 +326,7 @@ pub fn fourier_features(x: Tensor<3>, octaves: usize) -> Tensor<3> {
     for k in 0..octaves {
         let scaled = x.clone() * (std::f64::consts::PI * (1u64 << k) as f64);
         parts.push(scaled.clone().sin());
-        parts.push(scaled.cos());
+        parts.push(scaled.cos() - 1.0);
     }
     Tensor::cat(parts, 2)
 }
@@ -786,16 +789,21 @@ mod tests {
             tiny(4, 0).init(&device).with_fourier(2).is_err(),
             "no per-frame condition"
         );
-        // The features: the values, then sin and cos of π·2^k times them.
-        let v = Tensor::<3>::from_floats([[[0.25f32]]], &device);
+        // The features: the values, then sin and cos − 1 of π·2^k times them; all 0 at 0.
+        let v = Tensor::<3>::from_floats([[[0.25f32, 0.0]]], &device);
         let f: Vec<f32> = fourier_features(v, 2).into_data().try_into_vec().unwrap();
         let pi = std::f32::consts::PI;
         let want = [
             0.25,
+            0.0,
             (pi / 4.0).sin(),
-            (pi / 4.0).cos(),
+            0.0,
+            (pi / 4.0).cos() - 1.0,
+            0.0,
             (pi / 2.0).sin(),
-            (pi / 2.0).cos(),
+            0.0,
+            (pi / 2.0).cos() - 1.0,
+            0.0,
         ];
         assert!(
             f.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
