@@ -81,6 +81,10 @@ pub struct ControllabilityArgs {
     /// Guidance weight (default: the checkpoint's).
     #[arg(long)]
     guidance: Option<f32>,
+    /// With `--checkpoint`: guidance only while τ is below this, the conditional field alone
+    /// after (default: the checkpoint's `guidance_until`, 1 = every step).
+    #[arg(long)]
+    guidance_until: Option<f64>,
     /// Noise seed of the rollouts (the seed-distance rollouts use seed + 1).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -632,8 +636,14 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
     let (mut generator, model) = match (&args.checkpoint, &args.server) {
         (Some(dir), _) => {
             let device = crate::device::device(&args.device)?;
-            let wm = WorldModel::load(dir, &device)
+            let mut wm = WorldModel::load(dir, &device)
                 .with_context(|| format!("--checkpoint {}", dir.display()))?;
+            if let Some(until) = args.guidance_until {
+                if !(until > 0.0 && until <= 1.0) {
+                    bail!("--guidance-until: expected a time in (0, 1], got {until}");
+                }
+                wm.config.guidance_until = until;
+            }
             (Generator::Local(Box::new(wm)), dir.display().to_string())
         }
         (None, Some(url)) => (
@@ -642,6 +652,9 @@ pub fn run(args: ControllabilityArgs) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give --checkpoint or --server"),
     };
+    if args.guidance_until.is_some() && !matches!(generator, Generator::Local(_)) {
+        bail!("--guidance-until needs --checkpoint: a server samples with its checkpoint's");
+    }
     if !args.from_truth.is_empty() && !matches!(generator, Generator::Local(_)) {
         bail!("--from-truth needs --checkpoint: it runs the network on noised true latents");
     }

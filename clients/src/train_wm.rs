@@ -877,6 +877,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     shift: 3.0,
                 },
                 guidance: 1.0,
+                guidance_until: 1.0,
                 train_times: TimeSampling::LogitNormal {
                     mean: 0.0,
                     std: 1.0,

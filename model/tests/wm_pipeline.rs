@@ -491,3 +491,31 @@ fn chunks_regenerate_from_their_truth() {
         .unwrap_err();
     assert_eq!(field(e), "tau0");
 }
+
+/// Guidance until a time: 1 (the default) guides every step; a time between gives a third
+/// video, neither the guided one nor the conditional field's; a rollout without guidance is
+/// unchanged by it.
+#[test]
+fn guidance_can_stop_at_a_time() {
+    let device = Device::flex();
+    let mut wm = tiny_model(CondMode::Raw, &device).unwrap();
+    wm.config.sampler.steps = 4;
+    let mut guided = spec(&wm, "tabletop_human", 1, 2);
+    guided.guidance = Some(3.0);
+    let mut plain = guided.clone();
+    plain.guidance = Some(1.0);
+    let run = |wm: &WorldModel, s: &RolloutSpec| wm.rollout(vec![s.clone()], |_, _, _| {}).unwrap();
+    let always = run(&wm, &guided);
+    let conditional = run(&wm, &plain);
+    assert_ne!(always, conditional);
+    wm.config.guidance_until = 0.5;
+    let half = run(&wm, &guided);
+    assert_ne!(
+        half, always,
+        "the steps from τ 0.5 on are the conditional field's"
+    );
+    assert_ne!(half, conditional, "the steps before τ 0.5 are guided");
+    assert_eq!(run(&wm, &plain), conditional);
+    wm.config.guidance_until = 1.0;
+    assert_eq!(run(&wm, &guided), always);
+}

@@ -57,6 +57,12 @@ pub struct WmConfig {
     /// Default classifier-free guidance weight (1 = conditional field only).
     #[serde(default = "one")]
     pub guidance: f64,
+    /// Guidance acts while τ is below this and the conditional field alone from there on
+    /// (1 = at every step). Where the noise is high the model decides where things go, and
+    /// there guidance sharpens the actions' say; at low noise it mostly costs detail (the
+    /// objects of later chunks, docs/RESULTS.md).
+    #[serde(default = "one")]
+    pub guidance_until: f64,
     /// Training times τ.
     pub train_times: TimeSampling,
     /// Probability of dropping the condition in training (for guidance).

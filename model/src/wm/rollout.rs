@@ -470,7 +470,23 @@ impl WorldModel {
         } else {
             x0.clone()
         };
+        // From `guidance_until` on, the conditional field alone (its rows only).
+        let until = self.config.guidance_until;
+        let conditional = if cfg && until < 1.0 {
+            Some(self.config.cond.condition(
+                self.tokenizer.as_ref(),
+                &self.config.unit_features,
+                &chunks,
+                &vec![true; n],
+                &device,
+            )?)
+        } else {
+            None
+        };
         let velocity = |x: Tensor<5>, tau: f64| -> Tensor<5> {
+            if let Some(c) = conditional.as_ref().filter(|_| tau >= until) {
+                return self.velocity(x0.clone(), x, tau, n, c);
+            }
             let x = if cfg {
                 Tensor::cat(vec![x.clone(), x], 0)
             } else {

@@ -120,6 +120,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             shift: 1.0,
         },
         guidance: 1.0,
+        guidance_until: 1.0,
         train_times: TimeSampling::LogitNormal {
             mean: 0.0,
             std: 1.0,
