@@ -24,7 +24,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use wmunit_data::rng::Rng;
@@ -447,12 +447,7 @@ pub fn loss_gaps(
 ) -> anyhow::Result<Vec<LossGap>> {
     let (latents, own_chunks, swap_chunks) = chunk_inputs(wm, setup, episodes)?;
     let device = wm.device().clone();
-    let [b, t, ch, lh, lw] = latents.dims();
-    let mut rng = Rng::derive(setup.seed, "controllability-gap-noise", 0);
-    let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
-        .map(|_| rng.normal() as f32)
-        .collect();
-    let noise = Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), &device);
+    let noise = future_noise(&latents, setup.seed, "controllability-gap-noise", &device);
     GAP_TAUS
         .iter()
         .map(|&tau| {
@@ -473,6 +468,17 @@ pub fn loss_gaps(
             })
         })
         .collect()
+}
+
+/// Fixed standard-normal draws (`seed`, `label`) shaped like the future of `latents
+/// [B, 1 + L, C, h, w]`: `[B, L, C, h, w]`.
+fn future_noise(latents: &Tensor<5>, seed: u64, label: &str, device: &Device) -> Tensor<5> {
+    let [b, t, ch, lh, lw] = latents.dims();
+    let mut rng = Rng::derive(seed, label, 0);
+    let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
+        .map(|_| rng.normal() as f32)
+        .collect();
+    Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), device)
 }
 
 /// Every (episode, chunk)'s latents `[n·k, 1 + L, C, h, w]` (episode-major, its frames encoded
@@ -529,12 +535,13 @@ pub fn from_truth(
     let (h, k) = (setup.horizon, setup.chunks);
     let (latents, own_chunks, _) = chunk_inputs(wm, setup, episodes)?;
     let device = wm.device().clone();
-    let [b, t, ch, lh, lw] = latents.dims();
-    let mut rng = Rng::derive(setup.seed, "controllability-from-truth-noise", 0);
-    let noise: Vec<f32> = (0..b * (t - 1) * ch * lh * lw)
-        .map(|_| rng.normal() as f32)
-        .collect();
-    let noise = Tensor::<5>::from_data(TensorData::new(noise, [b, t - 1, ch, lh, lw]), &device);
+    let [_, t, ch, lh, lw] = latents.dims();
+    let noise = future_noise(
+        &latents,
+        setup.seed,
+        "controllability-from-truth-noise",
+        &device,
+    );
     std::iter::once(1.0)
         .chain(taus.iter().copied())
         .map(|tau0| {

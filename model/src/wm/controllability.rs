@@ -8,6 +8,7 @@
 use burn::tensor::{Tensor, TensorData};
 
 use super::condition::ChunkBatch;
+use super::dit::DitCondition;
 use super::error::WmError;
 use super::flow::{interpolate, target_velocity};
 use super::pipeline::WorldModel;
@@ -51,36 +52,10 @@ impl WorldModel {
         tau: f64,
         noise: Tensor<5>,
     ) -> Result<Vec<f64>, WmError> {
-        let [b, t, ..] = latents.dims();
-        let l = t - 1;
-        if chunks.len() != b || noise.dims()[0] != b || noise.dims()[1] != l {
-            return Err(WmError::Internal(format!(
-                "{} chunks, latents {:?}, noise {:?}",
-                chunks.len(),
-                latents.dims(),
-                noise.dims()
-            )));
-        }
+        let (b, l) = chunk_batch_dims(&latents, chunks, &noise)?;
         let device = self.device().clone();
-        let cond = self.config.cond.condition(
-            self.tokenizer.as_ref(),
-            &self.config.unit_features,
-            chunks,
-            &vec![true; b],
-            &device,
-        )?;
-        let mut x0 = latents.clone().narrow(1, 0, 1);
-        // The conditioning latent as rollouts give it: noised to the checkpoint's sampling
-        // level (fixed draws, so own and swapped actions see the same context).
+        let (cond, x0) = self.chunk_condition(&latents, chunks, "chunk-loss-context-noise")?;
         let sigma = self.config.context_noise;
-        if sigma > 0.0 {
-            let mut rng = wmunit_data::rng::Rng::derive(0, "chunk-loss-context-noise", 0);
-            let shape = x0.dims();
-            let n: usize = shape.iter().product();
-            let eps: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
-            let eps = Tensor::<5>::from_data(TensorData::new(eps, shape), &device);
-            x0 = x0 * (1.0 - sigma) + eps * sigma;
-        }
         let future = latents.narrow(1, 1, l);
         let taus = Tensor::<1>::from_data(TensorData::new(vec![tau as f32; b], [b]), &device);
         let noisy = interpolate(future.clone(), noise.clone(), taus);
@@ -114,16 +89,7 @@ impl WorldModel {
         tau0: f64,
         noise: Tensor<5>,
     ) -> Result<Tensor<5>, WmError> {
-        let [b, t, ..] = latents.dims();
-        let l = t - 1;
-        if chunks.len() != b || noise.dims()[0] != b || noise.dims()[1] != l {
-            return Err(WmError::Internal(format!(
-                "{} chunks, latents {:?}, noise {:?}",
-                chunks.len(),
-                latents.dims(),
-                noise.dims()
-            )));
-        }
+        let (b, l) = chunk_batch_dims(&latents, chunks, &noise)?;
         if !(0.0..=1.0).contains(&tau0) {
             return Err(WmError::invalid(
                 "tau0",
@@ -131,23 +97,8 @@ impl WorldModel {
             ));
         }
         let device = self.device().clone();
-        let cond = self.config.cond.condition(
-            self.tokenizer.as_ref(),
-            &self.config.unit_features,
-            chunks,
-            &vec![true; b],
-            &device,
-        )?;
+        let (cond, x0) = self.chunk_condition(&latents, chunks, "regenerate-context-noise")?;
         let sigma = self.config.context_noise;
-        let mut x0 = latents.clone().narrow(1, 0, 1);
-        if sigma > 0.0 {
-            let mut rng = wmunit_data::rng::Rng::derive(0, "regenerate-context-noise", 0);
-            let shape = x0.dims();
-            let n: usize = shape.iter().product();
-            let eps: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
-            let eps = Tensor::<5>::from_data(TensorData::new(eps, shape), &device);
-            x0 = x0 * (1.0 - sigma) + eps * sigma;
-        }
         let future = latents.narrow(1, 1, l);
         let taus = Tensor::<1>::from_data(TensorData::new(vec![tau0 as f32; b], [b]), &device);
         let start = interpolate(future, noise, taus);
@@ -161,6 +112,56 @@ impl WorldModel {
         };
         Ok(self.config.sampler.sample_from(start, tau0, velocity))
     }
+
+    /// The chunks' condition (always kept) and their conditioning latent as rollouts give it:
+    /// noised to the checkpoint's sampling level with fixed draws named `draws`, so every call
+    /// with the same latents (own and swapped actions alike) sees the same context.
+    fn chunk_condition(
+        &self,
+        latents: &Tensor<5>,
+        chunks: &ChunkBatch,
+        draws: &str,
+    ) -> Result<(DitCondition, Tensor<5>), WmError> {
+        let device = self.device().clone();
+        let cond = self.config.cond.condition(
+            self.tokenizer.as_ref(),
+            &self.config.unit_features,
+            chunks,
+            &vec![true; chunks.len()],
+            &device,
+        )?;
+        let mut x0 = latents.clone().narrow(1, 0, 1);
+        let sigma = self.config.context_noise;
+        if sigma > 0.0 {
+            let mut rng = wmunit_data::rng::Rng::derive(0, draws, 0);
+            let shape = x0.dims();
+            let n: usize = shape.iter().product();
+            let eps: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+            let eps = Tensor::<5>::from_data(TensorData::new(eps, shape), &device);
+            x0 = x0 * (1.0 - sigma) + eps * sigma;
+        }
+        Ok((cond, x0))
+    }
+}
+
+/// `(B, L)` of chunks' latents `[B, 1 + L, …]` with one condition per chunk and noise
+/// `[B, L, …]`; anything else is the caller's bug.
+fn chunk_batch_dims(
+    latents: &Tensor<5>,
+    chunks: &ChunkBatch,
+    noise: &Tensor<5>,
+) -> Result<(usize, usize), WmError> {
+    let [b, t, ..] = latents.dims();
+    let l = t.saturating_sub(1);
+    if chunks.len() != b || noise.dims()[0] != b || noise.dims()[1] != l {
+        return Err(WmError::Internal(format!(
+            "{} chunks, latents {:?}, noise {:?}",
+            chunks.len(),
+            latents.dims(),
+            noise.dims()
+        )));
+    }
+    Ok((b, l))
 }
 
 #[cfg(test)]

@@ -374,13 +374,7 @@ impl Dit {
     /// [`super::condition::UnitFeatures::per_frame`]) and each block starts as a copy of the
     /// shared weights, so the function is unchanged until training tells the frames apart.
     pub fn split_frame_embed(mut self, frames: usize) -> Dit {
-        // The layer that reads the per-frame condition: the bottleneck, or the MLP's first.
-        let first = match (&mut self.bottleneck, &mut self.frame_embed) {
-            (Some(b), _) => Some(b),
-            (None, Some(mlp)) => Some(&mut mlp.fc1),
-            (None, None) => None,
-        };
-        if let Some(layer) = first {
+        if let Some(layer) = self.condition_input_layer() {
             let w = layer.weight.val();
             let device = w.device();
             let w = Tensor::<2>::from_data(w.into_data(), &device);
@@ -610,6 +604,15 @@ impl Dit {
         }
     }
 
+    /// The layer that reads the per-frame condition: the bottleneck, or the condition MLP's first.
+    fn condition_input_layer(&mut self) -> Option<&mut Linear> {
+        match (&mut self.bottleneck, &mut self.frame_embed) {
+            (Some(b), _) => Some(b),
+            (None, Some(mlp)) => Some(&mut mlp.fc1),
+            (None, None) => None,
+        }
+    }
+
     /// The same network reading its per-frame condition with `octaves` of sinusoidal features
     /// ([`DitConfig::frame_cond_fourier`]) where it read its values only: the first layer that
     /// reads the condition gets zero weights for the new features, so the function is unchanged
@@ -624,10 +627,8 @@ impl Dit {
                 ),
             ));
         }
-        let first = match (&mut self.bottleneck, &mut self.frame_embed) {
-            (Some(b), _) => b,
-            (None, Some(mlp)) => &mut mlp.fc1,
-            (None, None) => unreachable!("a per-frame condition has an MLP"),
+        let Some(first) = self.condition_input_layer() else {
+            unreachable!("a per-frame condition has an MLP")
         };
         let w = first.weight.val();
         let [rows, out] = w.dims();
