@@ -874,6 +874,42 @@ fn train_world_models_and_run_the_demos() {
             .join("config.json")
             .exists()
     );
+    // A condition map added by `--init` (the model loads with it and its weights trained from
+    // their zero start); a checkpoint that has one cannot change its width, nothing written.
+    let mapped = p("wm_raw_cond_map");
+    assert_eq!(
+        from_init(&ae4, "raw", &wm4, &mapped, &["--cond-map", "8"]),
+        ExitCode::SUCCESS
+    );
+    let m = WorldModel::load(Path::new(&mapped), &Device::flex()).unwrap();
+    assert_eq!(m.config.dit.cond_map, 8);
+    let out = m
+        .dit()
+        .cond_map
+        .as_ref()
+        .expect("a condition map")
+        .out
+        .weight
+        .val();
+    assert!(
+        out.abs().max().into_scalar::<f32>() > 0.0,
+        "the map's output layer left its zero start"
+    );
+    assert_eq!(
+        from_init(
+            &ae4,
+            "raw",
+            &mapped,
+            &p("wm_cond_map_refused"),
+            &["--cond-map", "4"]
+        ),
+        ExitCode::FAILURE
+    );
+    assert!(
+        !Path::new(&p("wm_cond_map_refused"))
+            .join("config.json")
+            .exists()
+    );
     // Every context a group latent (the 4 frames ending at the context frame), and rollouts
     // (the periodic evaluation's) continuing from the last generated latent.
     let wm4_grouped = p("wm_raw4_grouped");

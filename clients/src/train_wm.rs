@@ -165,6 +165,13 @@ pub struct WmArgs {
     /// (the new features start unread, so it starts as the checkpoint).
     #[arg(long)]
     frame_cond_fourier: Option<usize>,
+    /// Width of the condition map (0 = none): every token also gets a product of its absolute
+    /// position's features and its frame's condition embedding, so a token can read where the
+    /// actions put the effector (`DitConfig::cond_map`). A new model's choice (default 0); with
+    /// `--init`, added to a checkpoint without one (its output starts at zero, so it starts as
+    /// the checkpoint).
+    #[arg(long)]
+    cond_map: Option<usize>,
     /// Weight of the moving latent positions in the loss: each position counts `1 + λ·m`, `m`
     /// its change from the context relative to the sample's mean change (0 = plain loss).
     #[arg(long)]
@@ -866,6 +873,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                     },
                     cond_bottleneck: args.cond_bottleneck.unwrap_or(0),
                     frame_cond_fourier: args.frame_cond_fourier.unwrap_or(0),
+                    cond_map: args.cond_map.unwrap_or(0),
                 },
                 height: h as usize,
                 width: w as usize,
@@ -976,6 +984,21 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             args.init.as_deref().unwrap_or(Path::new("")).display()
         ),
         _ => false,
+    };
+    // As for the position input: a condition map may be added to an `--init` checkpoint, whose
+    // file then lacks it, not changed once there.
+    let adds_cond_map = match args.cond_map.filter(|&k| k != config.dit.cond_map) {
+        Some(k) if config.dit.cond_map == 0 && config.dit.frame_cond_dim > 0 => {
+            config.dit.cond_map = k;
+            true
+        }
+        Some(k) => bail!(
+            "--init {} has a condition map of {} on a per-frame condition of {} values; --cond-map {k} can only add one where there is none and a per-frame condition",
+            args.init.as_deref().unwrap_or(Path::new("")).display(),
+            config.dit.cond_map,
+            config.dit.frame_cond_dim
+        ),
+        None => false,
     };
     // Only `--init` can disagree with the flag, as for the position input. The per-frame
     // weights are split from the shared ones after the checkpoint is loaded.
@@ -1183,7 +1206,10 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         // A position input being added is the one part the checkpoint may lack.
         let loaded = model
-            .load_from(&mut SafetensorsStore::from_file(&path).allow_partial(adds_position))
+            .load_from(
+                &mut SafetensorsStore::from_file(&path)
+                    .allow_partial(adds_position || adds_cond_map),
+            )
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         if splits_frame_embed {
             model = model.split_frame_embed(frames);
@@ -1214,11 +1240,16 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 "its per-frame condition read with {k} octaves of sinusoidal features (starting unread)"
             );
         }
-        if let Some((name, _)) = loaded
-            .missing
-            .iter()
-            .find(|(name, _)| !name.starts_with("position_in"))
-        {
+        if adds_cond_map {
+            eprintln!(
+                "a condition map of width {} added (its output starting at zero)",
+                config.dit.cond_map
+            );
+        }
+        if let Some((name, _)) = loaded.missing.iter().find(|(name, _)| {
+            !(adds_position && name.starts_with("position_in")
+                || adds_cond_map && name.starts_with("cond_map"))
+        }) {
             bail!("{}: no tensor `{name}`", path.display());
         }
         // The checkpoint's weights are its EMA weights, so both start from them.

@@ -86,6 +86,15 @@ pub struct Cross {
     pub out: Linear,
 }
 
+/// The condition map: token row `r` of frame `f` gets `W·((A·pos_r + a) ⊙ (B·e_f + b))`, `e_f`
+/// the frame's condition embedding.
+#[derive(Debug, Clone)]
+pub struct CondMap {
+    pub position: Linear,
+    pub condition: Linear,
+    pub out: Linear,
+}
+
 #[derive(Debug, Clone)]
 pub struct Block {
     pub norm1: LayerNorm,
@@ -119,6 +128,8 @@ pub struct CpuDit {
     pub position_in: Option<Linear>,
     pub time_embed: Mlp,
     pub frame_embed: Option<Mlp>,
+    /// Condition embedding × token position, added to every token.
+    pub cond_map: Option<CondMap>,
     pub context_embed: Option<Mlp>,
     pub blocks: Vec<Block>,
     pub norm_out: LayerNorm,
@@ -288,7 +299,25 @@ impl CpuDit {
         }
         let mut e = self.time_embed.silu(&features);
         if let (Some(mlp), Some(f)) = (&self.frame_embed, input.per_frame) {
-            for (e, v) in e.iter_mut().zip(mlp.silu(f)) {
+            let embedding = mlp.silu(f);
+            if let Some(map) = &self.cond_map {
+                // [s, K] for every sample times [B·T, K] per frame, then one product to D.
+                let at = map.position.apply(&position_features(t, hp, wp));
+                let by = map.condition.apply(&embedding);
+                let k = map.out.input();
+                let mut h = vec![0.0f32; rows * k];
+                for (r, hr) in h.chunks_exact_mut(k).enumerate() {
+                    let (a, f) = (r % s, (r / s) * t + (r % s) / hw);
+                    let (a, f) = (&at[a * k..(a + 1) * k], &by[f * k..(f + 1) * k]);
+                    for ((v, &a), &f) in hr.iter_mut().zip(a).zip(f) {
+                        *v = a * f;
+                    }
+                }
+                for (v, m) in x.iter_mut().zip(map.out.apply(&h)) {
+                    *v += m;
+                }
+            }
+            for (e, v) in e.iter_mut().zip(embedding) {
                 *e += v;
             }
         }

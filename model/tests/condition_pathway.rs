@@ -185,6 +185,7 @@ impl Toy {
             readout_dim: 0,
             cond_bottleneck: 0,
             frame_cond_fourier: 0,
+            cond_map: 0,
         }
     }
 

@@ -42,6 +42,7 @@ fn config() -> DitConfig {
         readout_dim: 0,
         cond_bottleneck: 0,
         frame_cond_fourier: 0,
+        cond_map: 0,
     }
 }
 

@@ -73,6 +73,16 @@ pub struct DitConfig {
     /// checkpoint ([`Dit::with_fourier`]) the new features start unread.
     #[serde(default)]
     pub frame_cond_fourier: usize,
+    /// Width of the condition map (0 = none): every token also gets
+    /// `W·((A·pos_i + a) ⊙ (B·c_t + b))`, a product of its absolute position's features and its
+    /// frame's condition embedding. AdaLN gives every token of a frame the same shift and scale,
+    /// so where the actions put the effector must be worked out by the blocks from those and
+    /// RoPE; the product is a learned kernel between a token's place and the condition (with
+    /// sinusoidal position features, `cos ω(i − p)` is exactly such a product), so a token can
+    /// read "the effector is here" directly. `W` starts at zero, so adding the map to a trained
+    /// checkpoint (`train wm --init --cond-map K`) starts from the same function.
+    #[serde(default)]
+    pub cond_map: usize,
 }
 
 fn four() -> usize {
@@ -120,6 +130,34 @@ pub struct DitBlock {
     pub modulation: Linear,
 }
 
+/// The condition map ([`DitConfig::cond_map`]): `W·((A·pos + a) ⊙ (B·e + b))`.
+#[derive(Module, Debug)]
+pub struct CondMap {
+    /// `A`: the tokens' position features ([`POSITION_FEATURES`]) → the map's width.
+    pub position: Linear,
+    /// `B`: a frame's condition embedding → the map's width.
+    pub condition: Linear,
+    /// `W`: the map's width → the tokens, zero-initialised.
+    pub out: Linear,
+}
+
+impl CondMap {
+    /// `[B, t·hp·wp, D]`: each token's term from its frame's condition embedding `e [B, t, D]`.
+    fn forward(&self, e: Tensor<3>, [t, hp, wp]: [usize; 3]) -> Tensor<3> {
+        let [b, _, _] = e.dims();
+        let hw = hp * wp;
+        let features = wmunit_kernels::dit::position_features(t, hp, wp);
+        let features = Tensor::<2>::from_data(
+            TensorData::new(features, [t * hw, POSITION_FEATURES]),
+            &e.device(),
+        );
+        let k = self.position.weight.dims()[1];
+        let at = self.position.forward(features).reshape([1, t, hw, k]);
+        let by = self.condition.forward(e).unsqueeze_dim::<4>(2);
+        self.out.forward((at * by).reshape([b, t * hw, k]))
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct Dit {
     pub patch_in: Linear,
@@ -134,6 +172,8 @@ pub struct Dit {
     /// The bottleneck, or without one the frame condition embedding → the readout target
     /// ([`DitConfig::readout_dim`]).
     pub readout: Option<Linear>,
+    /// Condition embedding × token position → every token ([`DitConfig::cond_map`]).
+    pub cond_map: Option<CondMap>,
     pub context_embed: Option<Mlp>,
     pub blocks: Vec<DitBlock>,
     pub norm_out: LayerNorm,
@@ -178,6 +218,12 @@ impl DitConfig {
             return Err(format!(
                 "a condition bottleneck of {} needs a per-frame condition (frame_cond_dim 0)",
                 self.cond_bottleneck
+            ));
+        }
+        if self.cond_map > 0 && self.frame_cond_dim == 0 {
+            return Err(format!(
+                "a condition map of {} needs a per-frame condition (frame_cond_dim 0)",
+                self.cond_map
             ));
         }
         Ok(())
@@ -240,6 +286,11 @@ impl DitConfig {
                 };
                 LinearConfig::new(from, self.readout_dim).init(device)
             }),
+            cond_map: (self.frame_cond_dim > 0 && self.cond_map > 0).then(|| CondMap {
+                position: LinearConfig::new(POSITION_FEATURES, self.cond_map).init(device),
+                condition: LinearConfig::new(d, self.cond_map).init(device),
+                out: zero_linear(self.cond_map, d, device),
+            }),
             context_embed: (self.context_dim > 0).then(|| Mlp::new(self.context_dim, d, d, device)),
             blocks: (0..self.depth).map(|_| self.block(device)).collect(),
             norm_out: norm(d, device),
@@ -270,8 +321,15 @@ impl DitConfig {
         } else {
             0
         };
+        let cond_map = if self.cond_map > 0 && self.frame_cond_dim > 0 {
+            let k = self.cond_map as u64;
+            s * (POSITION_FEATURES as u64 + d) * k + t * d * k
+        } else {
+            0
+        };
         let io = context_in
             + position_in
+            + cond_map
             + s * 2 * self.patch_dim() as u64 * d
             + t * (TIME_FEATURES as u64 * d + 3 * d * d)
             + n * (self.context_dim as u64 * d + d * d);
@@ -686,6 +744,9 @@ impl Dit {
             .time_embed
             .silu(time_features(tau.reshape([b * t])).reshape([b, t, TIME_FEATURES]));
         if let Some(c) = self.frame_condition(cond) {
+            if let Some(map) = &self.cond_map {
+                tokens = tokens + map.forward(c.clone(), [t, h / p, w / p]);
+            }
             e = e + c;
         }
         let e = silu(e);
@@ -736,6 +797,7 @@ mod tests {
             readout_dim: 0,
             cond_bottleneck: 0,
             frame_cond_fourier: 0,
+            cond_map: 0,
         }
     }
 
@@ -1137,5 +1199,68 @@ mod tests {
         let b = frame.narrow(3, 2, 2).narrow(4, 2, 2);
         let diff = (a - b).abs().max().into_scalar::<f32>();
         assert!(diff > 1e-3, "{diff}");
+    }
+
+    /// A condition map starts as a no-op (its output at zero), and once drawn makes the
+    /// condition's effect depend on the token's place: on a uniform input, AdaLN alone moves
+    /// every token of a frame alike when the condition changes, the map does not.
+    #[test]
+    fn cond_map_starts_as_a_no_op_and_then_places_the_condition() {
+        let device = Device::flex();
+        let mut dit = tiny(0, 5).init(&device);
+        open_gates(&mut dit, &device);
+        let x = Tensor::<5>::ones([1, 2, 4, 4, 4], &device) * 0.5;
+        let tau = Tensor::<2>::from_floats([[1.0, 0.4]], &device);
+        let cond = |v: f32| DitCondition {
+            context: None,
+            per_frame: Some(Tensor::<3>::ones([1, 2, 5], &device) * v),
+        };
+        // Frame 1's change from condition 1 to condition −1, at its top-left and bottom-right patch.
+        let change_by_place = |dit: &Dit| {
+            let change = (dit.forward(x.clone(), tau.clone(), &cond(1.0))
+                - dit.forward(x.clone(), tau.clone(), &cond(-1.0)))
+            .narrow(1, 1, 1);
+            let a = change.clone().narrow(3, 0, 2).narrow(4, 0, 2);
+            let b = change.narrow(3, 2, 2).narrow(4, 2, 2);
+            let moved = a.clone().abs().max().into_scalar::<f32>();
+            (moved, (a - b).abs().max().into_scalar::<f32>())
+        };
+        let (moved, apart) = change_by_place(&dit);
+        assert!(moved > 1e-3, "AdaLN carries the condition: {moved}");
+        assert!(
+            apart < 1e-4 * moved.max(1.0),
+            "AdaLN moves every place alike: {apart} of {moved}"
+        );
+
+        let mut with = DitConfig {
+            cond_map: 6,
+            ..tiny(0, 5)
+        }
+        .init(&device);
+        let map = with.cond_map.take().expect("a condition map");
+        let mut with = dit.clone();
+        with.cond_map = Some(map);
+        assert_eq!(
+            with.forward(x.clone(), tau.clone(), &cond(1.0)).into_data(),
+            dit.forward(x.clone(), tau.clone(), &cond(1.0)).into_data(),
+            "a fresh map adds nothing"
+        );
+        if let Some(map) = &mut with.cond_map {
+            map.out = LinearConfig::new(6, 24).init(&device);
+        }
+        let (moved, apart) = change_by_place(&with);
+        assert!(
+            apart > 1e-2 * moved,
+            "the map moves places differently: {apart} of {moved}"
+        );
+        assert!(
+            DitConfig {
+                cond_map: 6,
+                ..tiny(4, 0)
+            }
+            .validate()
+            .is_err(),
+            "a map needs a per-frame condition"
+        );
     }
 }

@@ -6,7 +6,7 @@
 use burn::module::Param;
 use burn::nn::{LayerNorm, Linear};
 use burn::tensor::{Tensor, TensorData};
-use wmunit_kernels::dit::{Block, CpuDit, Cross, Dims, Input, Mlp as CpuMlp};
+use wmunit_kernels::dit::{Block, CondMap, CpuDit, Cross, Dims, Input, Mlp as CpuMlp};
 use wmunit_kernels::layer_norm::LayerNorm as CpuLayerNorm;
 use wmunit_kernels::linear::Linear as CpuLinear;
 
@@ -113,6 +113,13 @@ impl Dit {
                 Some(b) => folded(b, m),
                 None => mlp(m),
             })?,
+            cond_map: optional(&self.cond_map, |m| {
+                Some(CondMap {
+                    position: linear(&m.position)?,
+                    condition: linear(&m.condition)?,
+                    out: linear(&m.out)?,
+                })
+            })?,
             context_embed: optional(&self.context_embed, mlp)?,
             blocks,
             norm_out: norm(&self.norm_out)?,
@@ -168,6 +175,9 @@ mod tests {
         if cfg.position_input {
             dit.position_in = Some(LinearConfig::new(POSITION_FEATURES, d).init(device));
         }
+        if let Some(map) = &mut dit.cond_map {
+            map.out = LinearConfig::new(cfg.cond_map, d).init(device);
+        }
         dit.patch_out = LinearConfig::new(d, cfg.patch_dim()).init(device);
         dit.modulation_out = LinearConfig::new(d, 2 * d).init(device);
         for b in &mut dit.blocks {
@@ -188,14 +198,17 @@ mod tests {
             position_input,
             cond_bottleneck,
             fourier,
+            cond_map,
         ) in [
-            (6, 0, false, false, 0, 0),
-            (0, 5, false, false, 0, 0),
-            (6, 5, false, true, 0, 0),
-            (0, 5, true, true, 0, 0),
-            (0, 7, false, false, 3, 0),
-            (0, 5, false, false, 0, 3),
-            (0, 7, false, false, 3, 2),
+            (6, 0, false, false, 0, 0, 0),
+            (0, 5, false, false, 0, 0, 0),
+            (6, 5, false, true, 0, 0, 0),
+            (0, 5, true, true, 0, 0, 0),
+            (0, 7, false, false, 3, 0, 0),
+            (0, 5, false, false, 0, 3, 0),
+            (0, 7, false, false, 3, 2, 0),
+            (0, 5, true, false, 0, 0, 6),
+            (0, 7, false, true, 3, 2, 4),
         ] {
             let cfg = DitConfig {
                 latent_channels: 4,
@@ -212,6 +225,7 @@ mod tests {
                 readout_dim: 0,
                 cond_bottleneck,
                 frame_cond_fourier: fourier,
+                cond_map,
             };
             let dit = drawn(&cfg, &device);
             let kernel = dit.cpu_kernel().expect("plain CPU device");
@@ -274,6 +288,7 @@ mod tests {
             readout_dim: 0,
             cond_bottleneck: 0,
             frame_cond_fourier: 0,
+            cond_map: 0,
         };
         assert!(cfg.init(&Device::flex().autodiff()).cpu_kernel().is_none());
         assert!(cfg.init(&Device::flex()).cpu_kernel().is_some());

@@ -137,6 +137,19 @@ pub struct SessionSpec {
     pub seed: u64,
 }
 
+/// Whether `field`'s states are one per chunk of `k` (`k × s` values) rather than one for the
+/// whole rollout (`s` values); any other length is refused, naming the field.
+fn per_chunk(field: &str, state: &[f32], s: usize, k: usize, body: &str) -> Result<bool, WmError> {
+    match state.len() {
+        n if n == s => Ok(false),
+        n if n == k * s => Ok(true),
+        n => Err(WmError::invalid(
+            field,
+            format!("{s} values (or {k} × {s} for per-chunk states) for {body}, got {n}"),
+        )),
+    }
+}
+
 impl WorldModel {
     /// Validates a request and encodes its observation; no chunk is generated yet. The same as
     /// [`WorldModel::open`] followed by one [`WorldModel::extend`] per chunk, so a session fed
@@ -165,20 +178,7 @@ impl WorldModel {
             ));
         }
         let (s, a) = (e.state_dim, e.action_dim);
-        let per_chunk_states = if spec.state.len() == s {
-            false
-        } else if spec.state.len() == k * s {
-            true
-        } else {
-            return Err(WmError::invalid(
-                "state",
-                format!(
-                    "{s} values (or {k} × {s} for per-chunk states) for {}, got {}",
-                    e.name,
-                    spec.state.len()
-                ),
-            ));
-        };
+        let per_chunk_states = per_chunk("state", &spec.state, s, k, &e.name)?;
         let scene_states = match &spec.scene {
             Some(scene) => Some(self.scene_states(scene, k)?),
             None => None,
@@ -212,20 +212,7 @@ impl WorldModel {
             .map_err(|e| e.in_field("scene.embodiment"))?;
         let e = self.embodiment_info(norm.embodiment_id, &norm.embodiment)?;
         let s = e.state_dim;
-        let per_chunk = if scene.state.len() == s {
-            false
-        } else if scene.state.len() == k * s {
-            true
-        } else {
-            return Err(WmError::invalid(
-                "scene.state",
-                format!(
-                    "{s} values (or {k} × {s} for per-chunk states) for {}, got {}",
-                    e.name,
-                    scene.state.len()
-                ),
-            ));
-        };
+        let per_chunk = per_chunk("scene.state", &scene.state, s, k, &e.name)?;
         let no_actions = vec![0.0; self.info().horizon * e.action_dim];
         (0..k)
             .map(|c| {

@@ -109,6 +109,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
             readout_dim: 0,
             cond_bottleneck: 0,
             frame_cond_fourier: 0,
+            cond_map: 0,
         },
         height: 32,
         width: 32,
