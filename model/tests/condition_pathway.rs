@@ -4,8 +4,9 @@
 //! trained for a bounded number of steps, in every condition mode, must show a clear action
 //! loss gap (held-out flow-matching loss with rebased swapped actions above the loss with the
 //! sample's own) and a ΔPSNR well above zero; and after a few updates every parameter of the
-//! condition pathway must receive a gradient. If any of this fails, the pathway is broken and
-//! no amount of training on real video can help.
+//! condition pathway must receive a gradient. A condition map (`DitConfig::cond_map`) must place
+//! the dot clearly better than AdaLN alone in the same steps. If any of this fails, the pathway
+//! is broken and no amount of training on real video can help.
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -345,7 +346,7 @@ fn pathway_gradients(toy: &Toy, dit: &Dit, device: &Device) -> Vec<(String, f64)
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             let path = self.path.join(".");
-            let on_pathway = ["frame_embed", "context_embed", "cross"]
+            let on_pathway = ["frame_embed", "cond_map", "context_embed", "cross"]
                 .iter()
                 .any(|p| path.contains(p));
             if on_pathway {
@@ -392,13 +393,25 @@ fn every_condition_mode_learns_to_follow_a_moving_dot() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(0);
-    for cond in CondMode::ALL {
+    // Every mode, then `raw` again with a condition map (`DitConfig::cond_map`), which must
+    // learn where to put the dot clearly faster than AdaLN alone.
+    let arms = CondMode::ALL
+        .into_iter()
+        .map(|c| (c, 0))
+        .chain([(CondMode::Raw, 32)]);
+    let mut raw_delta = Vec::new();
+    for (cond, cond_map) in arms {
         if only.as_deref().is_some_and(|m| m != cond.name()) {
             continue;
         }
         let toy = Toy::new(cond);
         device.seed(seed);
-        let dit = toy.dit_config().init(&device);
+        let dit = DitConfig {
+            cond_map,
+            ..toy.dit_config()
+        }
+        .init(&device);
+        let cond = format!("{cond}{}", if cond_map > 0 { " + map" } else { "" });
         // AdaLN-Zero: at initialisation the zero output layers block every gradient below them;
         // after a few updates the whole pathway must be reached.
         let early = toy.train(dit, 5, &device);
@@ -434,6 +447,17 @@ fn every_condition_mode_learns_to_follow_a_moving_dot() {
                 d.mean, d.ci95
             ));
         }
+        if toy.cond == CondMode::Raw {
+            raw_delta.push((cond, d));
+        }
+    }
+    if let [(_, plain), (_, mapped)] = &raw_delta[..]
+        && mapped.mean - mapped.ci95 <= plain.mean + plain.ci95
+    {
+        failures.push(format!(
+            "raw + map does not place the dot better than raw: ΔPSNR {:.2} ± {:.2} against {:.2} ± {:.2} dB",
+            mapped.mean, mapped.ci95, plain.mean, plain.ci95
+        ));
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
