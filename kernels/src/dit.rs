@@ -276,9 +276,14 @@ impl CpuDit {
             }
         }
 
-        if let Some(pi) = &self.position_in {
+        // The modulation row of token row r: its sample's frame.
+        let frame_of = |r: usize| (r / s) * t + (r % s) / hw;
+        // The tokens' position features, read by the position input and the condition map.
+        let positions = (self.position_in.is_some() || self.cond_map.is_some())
+            .then(|| position_features(t, hp, wp));
+        if let (Some(pi), Some(positions)) = (&self.position_in, &positions) {
             // The same [T·hw, D] rows for every sample.
-            let pos = pi.apply(&position_features(t, hp, wp));
+            let pos = pi.apply(positions);
             for xs in x.chunks_exact_mut(s * d) {
                 for (v, &p) in xs.iter_mut().zip(&pos) {
                     *v += p;
@@ -300,14 +305,14 @@ impl CpuDit {
         let mut e = self.time_embed.silu(&features);
         if let (Some(mlp), Some(f)) = (&self.frame_embed, input.per_frame) {
             let embedding = mlp.silu(f);
-            if let Some(map) = &self.cond_map {
+            if let (Some(map), Some(positions)) = (&self.cond_map, &positions) {
                 // [s, K] for every sample times [B·T, K] per frame, then one product to D.
-                let at = map.position.apply(&position_features(t, hp, wp));
+                let at = map.position.apply(positions);
                 let by = map.condition.apply(&embedding);
                 let k = map.out.input();
                 let mut h = vec![0.0f32; rows * k];
                 for (r, hr) in h.chunks_exact_mut(k).enumerate() {
-                    let (a, f) = (r % s, (r / s) * t + (r % s) / hw);
+                    let (a, f) = (r % s, frame_of(r));
                     let (a, f) = (&at[a * k..(a + 1) * k], &by[f * k..(f + 1) * k]);
                     for ((v, &a), &f) in hr.iter_mut().zip(a).zip(f) {
                         *v = a * f;
@@ -343,8 +348,6 @@ impl CpuDit {
             })
             .collect();
         let (cos, sin) = rope::tables([t, hp, wp], hd, rope_theta);
-        // The modulation row of token row r: its sample's frame.
-        let frame_of = |r: usize| (r / s) * t + (r % s) / hw;
 
         let parts = rayon::current_num_threads().clamp(1, rows.max(1));
         let per = rows.div_ceil(parts).max(1);
