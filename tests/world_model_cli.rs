@@ -253,6 +253,15 @@ fn train_world_models_and_run_the_demos() {
         args.extend(extra);
         run(&args)
     };
+    // A refused `--init` run fails before it writes anything.
+    let refused_init = |autoencoder: &str, cond: &str, init: &str, out: &str, extra: &[&str]| {
+        let code = from_init(autoencoder, cond, init, out, extra);
+        assert_eq!(code, ExitCode::FAILURE, "{extra:?}");
+        assert!(
+            !Path::new(out).join("config.json").exists(),
+            "{out} written"
+        );
+    };
     let fine_tune_with = |init: &str, out: &str, tokenizer: Option<&str>, extra: &[&str]| {
         let mut extra = extra.to_vec();
         extra.extend(tokenizer.iter().flat_map(|t| ["--tokenizer", t]));
@@ -306,10 +315,7 @@ fn train_world_models_and_run_the_demos() {
     assert_eq!(on_wide(&ae_wide, &raw, &wm_wide), ExitCode::SUCCESS);
     let wide = WorldModel::load(Path::new(&wm_wide), &Device::flex()).unwrap();
     assert_eq!(wide.config.dit.latent_channels, 12);
-    assert_eq!(
-        on_wide(&ae_dir, &wm_wide, &p("wm_narrowed")),
-        ExitCode::FAILURE
-    );
+    refused_init(&ae_dir, "raw", &wm_wide, &p("wm_narrowed"), &[]);
     // `--depth` above an `--init` checkpoint's appends identity blocks; fewer blocks, or
     // another width, heads or patch, is refused (a new model's choice).
     let deep = p("wm_raw_deep");
@@ -325,11 +331,7 @@ fn train_world_models_and_run_the_demos() {
         ["--heads", "4"],
         ["--patch", "1"],
     ] {
-        assert_eq!(
-            from_init(&ae_dir, "raw", &deep, &p("wm_raw_refused"), &refused),
-            ExitCode::FAILURE,
-            "{refused:?}"
-        );
+        refused_init(&ae_dir, "raw", &deep, &p("wm_raw_refused"), &refused);
     }
     assert_eq!(
         from_init(
@@ -370,11 +372,7 @@ fn train_world_models_and_run_the_demos() {
         );
     }
     for refused in [&["--time-shift", "0"][..], &["--sampler-shift=-1"]] {
-        assert_eq!(
-            from_init(&ae_dir, "raw", &shifted, &p("wm_raw_shift_bad"), refused),
-            ExitCode::FAILURE,
-            "{refused:?}"
-        );
+        refused_init(&ae_dir, "raw", &shifted, &p("wm_raw_shift_bad"), refused);
     }
     // Per-frame UniT features: `--init` splits the shared AdaLN weights into one copy per
     // generated latent frame (never merged back); a new model can start with them; `raw` has
@@ -837,15 +835,7 @@ fn train_world_models_and_run_the_demos() {
         moved.config.dit.frame_cond_dim,
         5 * wmunit_data::UNIFIED_DIM
     );
-    assert_eq!(
-        from_init(&ae4, "unit", &unit, &p("wm_unit_refused"), &[]),
-        ExitCode::FAILURE
-    );
-    assert!(
-        !Path::new(&p("wm_unit_refused"))
-            .join("config.json")
-            .exists()
-    );
+    refused_init(&ae4, "unit", &unit, &p("wm_unit_refused"), &[]);
     // Sinusoidal condition features added by `--init` (the model loads and reads them); a
     // checkpoint that has them cannot change their number, nothing written.
     let fourier = p("wm_raw_fourier");
@@ -859,20 +849,13 @@ fn train_world_models_and_run_the_demos() {
         f.config.dit.frame_cond_input(),
         5 * 5 * wmunit_data::UNIFIED_DIM
     );
-    assert_eq!(
-        from_init(
-            &ae4,
-            "raw",
-            &fourier,
-            &p("wm_fourier_refused"),
-            &["--frame-cond-fourier", "3"]
-        ),
-        ExitCode::FAILURE
-    );
-    assert!(
-        !Path::new(&p("wm_fourier_refused"))
-            .join("config.json")
-            .exists()
+    let more_octaves = ["--frame-cond-fourier", "3"];
+    refused_init(
+        &ae4,
+        "raw",
+        &fourier,
+        &p("wm_fourier_refused"),
+        &more_octaves,
     );
     // A condition map added by `--init` (the model loads with it and its weights trained from
     // their zero start); a checkpoint that has one cannot change its width, nothing written.
@@ -895,20 +878,12 @@ fn train_world_models_and_run_the_demos() {
         out.abs().max().into_scalar::<f32>() > 0.0,
         "the map's output layer left its zero start"
     );
-    assert_eq!(
-        from_init(
-            &ae4,
-            "raw",
-            &mapped,
-            &p("wm_cond_map_refused"),
-            &["--cond-map", "4"]
-        ),
-        ExitCode::FAILURE
-    );
-    assert!(
-        !Path::new(&p("wm_cond_map_refused"))
-            .join("config.json")
-            .exists()
+    refused_init(
+        &ae4,
+        "raw",
+        &mapped,
+        &p("wm_cond_map_refused"),
+        &["--cond-map", "4"],
     );
     // Every context a group latent (the 4 frames ending at the context frame), and rollouts
     // (the periodic evaluation's) continuing from the last generated latent.

@@ -35,6 +35,9 @@ use wmunit_model::wm::{
 use wmunit_video::Frame;
 
 use crate::latent_store::{EpisodeLatents, LatentStore};
+use init_plan::InitPlan;
+
+mod init_plan;
 use wmunit_model::distributed::{Collective, all_reduce_mean, rows_of, select};
 use wmunit_train::{
     Evaluation, Gradients, Progress, RunState, Schedule, Settings, Task, TrainLoop, resume_files,
@@ -717,25 +720,6 @@ fn bottleneck_fit(
     Ok((reduced, r2))
 }
 
-/// A new model's on/off choice that `--init` keeps: `--flag asked` must agree with what the
-/// checkpoint `has`.
-fn kept_by_init(
-    init: Option<&Path>,
-    flag: &str,
-    asked: Option<bool>,
-    has: bool,
-    what: &str,
-) -> anyhow::Result<()> {
-    match asked {
-        Some(asked) if asked != has => bail!(
-            "--init {} was trained {} {what}, --{flag} {asked} cannot change that",
-            init.unwrap_or(Path::new("")).display(),
-            if has { "with" } else { "without" }
-        ),
-        _ => Ok(()),
-    }
-}
-
 /// Warm-up over 2% of the run (at most 500 steps), then a cosine decay to a tenth of the peak.
 fn schedule(args: &WmArgs) -> Schedule {
     Schedule {
@@ -940,24 +924,6 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             ContextSource::Frame
         };
     }
-    if let Some(k) = args
-        .cond_bottleneck
-        .filter(|&k| k != config.dit.cond_bottleneck)
-    {
-        // Only `--init` can disagree: a new model took the flag above.
-        bail!(
-            "--cond-bottleneck {k} differs from --init {}'s {}: a bottleneck is a new model's choice",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            config.dit.cond_bottleneck
-        );
-    }
-    if config.train_readout_weight > 0.0 && config.dit.readout_dim == 0 {
-        bail!(
-            "--readout-weight {} needs a condition readout, and --init {} was made without one",
-            config.train_readout_weight,
-            args.init.as_deref().unwrap_or(Path::new("")).display()
-        );
-    }
     if args.cross_attention_zero_init && (args.init.is_some() || config.dit.context_dim == 0) {
         bail!(
             "--cross-attention-zero-init is a new model's choice and needs cross-attention (a mode with a tokenizer, not --unit-cross-attention false)"
@@ -976,71 +942,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
             );
         }
     }
-    // Only `--init` can disagree with the flag: a new model took it above.
-    let adds_position = match args.position_input {
-        Some(true) => !std::mem::replace(&mut config.dit.position_input, true),
-        Some(false) if config.dit.position_input => bail!(
-            "--init {} has a position input, --position-input false cannot drop it",
-            args.init.as_deref().unwrap_or(Path::new("")).display()
-        ),
-        _ => false,
+    // Only `--init` can disagree with the model flags: a new model took them above.
+    let init_plan = match &args.init {
+        Some(dir) => Some(InitPlan::new(
+            dir,
+            &args,
+            &mut config,
+            cond,
+            g,
+            autoencoder.config.latent_channels,
+            (w, h),
+        )?),
+        None => None,
     };
-    // As for the position input: a condition map may be added to an `--init` checkpoint, whose
-    // file then lacks it, not changed once there.
-    let adds_cond_map = match args.cond_map.filter(|&k| k != config.dit.cond_map) {
-        Some(k) if config.dit.cond_map == 0 && config.dit.frame_cond_dim > 0 => {
-            config.dit.cond_map = k;
-            true
-        }
-        Some(k) => bail!(
-            "--init {} has a condition map of {} on a per-frame condition of {} values; --cond-map {k} can only add one where there is none and a per-frame condition",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            config.dit.cond_map,
-            config.dit.frame_cond_dim
-        ),
-        None => false,
-    };
-    // Only `--init` can disagree with the flag, as for the position input. The per-frame
-    // weights are split from the shared ones after the checkpoint is loaded.
-    let frames = args.horizon / autoencoder.temporal_factor();
-    let splits_frame_embed = match args.unit_per_frame {
-        Some(true) if !config.unit_features.per_frame => {
-            config.unit_features.per_frame = true;
-            true
-        }
-        Some(false) if config.unit_features.per_frame => bail!(
-            "--init {} reads UniT features per frame, --unit-per-frame false cannot merge them",
-            args.init.as_deref().unwrap_or(Path::new("")).display()
-        ),
-        _ => false,
-    };
-    // New models' choices that `--init` keeps: a flag given must agree with the checkpoint.
-    let u = &config.unit_features;
-    let init = args.init.as_deref();
-    kept_by_init(
-        init,
-        "unit-state",
-        args.unit_state,
-        u.state,
-        "the state input",
-    )?;
-    let whitened = !u.whiten.is_empty();
-    kept_by_init(
-        init,
-        "unit-whiten",
-        args.unit_whiten,
-        whitened,
-        "whitened features",
-    )?;
-    let cross = !u.adaln_only;
-    let what = "cross-attention to the features";
-    kept_by_init(
-        init,
-        "unit-cross-attention",
-        args.unit_cross_attention,
-        cross,
-        what,
-    )?;
     if args.unit_whiten == Some(true) && !cond.uses_tokenizer() {
         bail!("--unit-whiten needs a mode with a tokenizer, --cond is `{cond}`");
     }
@@ -1048,114 +962,6 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     if (u.per_frame || u.state || u.adaln_only) && !(cond.uses_tokenizer() && u.adaln) {
         bail!(
             "--unit-per-frame, --unit-state and --unit-cross-attention false need a mode with a tokenizer and --unit-adaln true"
-        );
-    }
-    // An `--init` checkpoint on fewer latent channels than the autoencoder's (one widened by
-    // `train autoencoder --latent-channels`) is widened to them; the reverse cannot be.
-    let source_channels = config.dit.latent_channels;
-    let ae_channels = autoencoder.config.latent_channels;
-    if source_channels != ae_channels {
-        if source_channels > ae_channels {
-            bail!(
-                "--init {} reads latents of {source_channels} channels, --autoencoder {} makes {ae_channels}",
-                args.init.as_deref().unwrap_or(Path::new("")).display(),
-                args.autoencoder.display()
-            );
-        }
-        config.dit.latent_channels = ae_channels;
-    }
-    // The DiT's shape is a new model's choice, but for its depth: an `--init` checkpoint
-    // `--depth` asks deeper than is deepened after loading.
-    for (flag, asked, has) in [
-        ("hidden", args.hidden, config.dit.hidden),
-        ("heads", args.heads, config.dit.heads),
-        ("patch", args.patch, config.dit.patch),
-    ] {
-        if let Some(asked) = asked.filter(|&a| a != has) {
-            bail!(
-                "--init {} has {flag} {has}, --{flag} {asked} cannot change it (a new model's choice)",
-                args.init.as_deref().unwrap_or(Path::new("")).display()
-            );
-        }
-    }
-    let source_depth = config.dit.depth;
-    if let Some(depth) = args.depth.filter(|&d| d != source_depth) {
-        if depth < source_depth {
-            bail!(
-                "--init {} has {source_depth} blocks, --depth {depth} cannot drop any (more deepens it)",
-                args.init.as_deref().unwrap_or(Path::new("")).display()
-            );
-        }
-        config.dit.depth = depth;
-    }
-    // Sinusoidal condition features can be added to an `--init` checkpoint read without them
-    // ([`Dit::with_fourier`], after any reshaping of its condition), not changed once it has them.
-    let source_fourier = config.dit.frame_cond_fourier;
-    let adds_fourier = match args.frame_cond_fourier.filter(|&k| k != source_fourier) {
-        Some(k) if source_fourier == 0 && config.dit.frame_cond_dim > 0 => {
-            config.dit.frame_cond_fourier = k;
-            Some(k)
-        }
-        Some(k) => bail!(
-            "--init {} reads its per-frame condition with {source_fourier} octaves of {} values; --frame-cond-fourier {k} can only add octaves to one read without them",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            config.dit.frame_cond_dim
-        ),
-        None => None,
-    };
-    // An `--init` `raw` checkpoint made on an autoencoder of another temporal factor reads
-    // another number of actions per latent frame: regrouped after loading
-    // ([`Dit::regroup_frame_actions`]). The tokenizer modes' conditions cannot move.
-    let mut regroups_from = None;
-    if let Some(dir) = init {
-        let source_factor = init_temporal_factor(dir)?;
-        if source_factor != g {
-            if config.cond != CondMode::Raw {
-                bail!(
-                    "--init {} was trained on an autoencoder of temporal factor {source_factor}, --autoencoder {} has {g}; only a `raw` model moves to another factor",
-                    dir.display(),
-                    args.autoencoder.display()
-                );
-            }
-            regroups_from = Some(source_factor);
-        }
-    }
-    if source_fourier > 0 && (regroups_from.is_some() || splits_frame_embed) {
-        bail!(
-            "--init {} reads its condition with sinusoidal features: its condition cannot be regrouped or split per frame",
-            args.init.as_deref().unwrap_or(Path::new("")).display()
-        );
-    }
-    let unsplit_frame_cond_dim = config.dit.frame_cond_dim;
-    if regroups_from.is_some() {
-        config.dit.frame_cond_dim = (g + 1) * UNIFIED_DIM;
-    }
-    if splits_frame_embed {
-        if config.unit_features.state {
-            bail!("--unit-per-frame true cannot split a checkpoint with a state input");
-        }
-        config.dit.frame_cond_dim *= frames;
-    }
-    if config.cond != cond {
-        bail!(
-            "--init {} is a `{}` model, --cond is `{cond}`",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            config.cond
-        );
-    }
-    if (config.width, config.height) != (w as usize, h as usize) {
-        bail!(
-            "--init {} makes {}x{} frames, the data has {w}x{h}",
-            args.init.as_deref().unwrap_or(Path::new("")).display(),
-            config.width,
-            config.height
-        );
-    }
-    if config.horizon != args.horizon {
-        bail!(
-            "--init has chunks of {}, --horizon is {}",
-            config.horizon,
-            args.horizon
         );
     }
     let mut norms: Vec<Normalizer> = Vec::new();
@@ -1185,86 +991,11 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         ema = WorldModel::load(&args.out, &plain)?.into_dit();
         restored.announce(&args.out, step);
-    } else if let Some(dir) = &args.init {
-        let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
-        let widens = source_channels != config.dit.latent_channels;
-        let deepens = source_depth != config.dit.depth;
-        if splits_frame_embed
-            || widens
-            || deepens
-            || regroups_from.is_some()
-            || adds_fourier.is_some()
-        {
-            model = DitConfig {
-                frame_cond_dim: unsplit_frame_cond_dim,
-                latent_channels: source_channels,
-                depth: source_depth,
-                frame_cond_fourier: source_fourier,
-                ..config.dit.clone()
-            }
-            .init(&device);
-        }
-        // A position input being added is the one part the checkpoint may lack.
-        let loaded = model
-            .load_from(
-                &mut SafetensorsStore::from_file(&path)
-                    .allow_partial(adds_position || adds_cond_map),
-            )
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        if splits_frame_embed {
-            model = model.split_frame_embed(frames);
-        }
-        if let Some(from) = regroups_from {
-            model = model.regroup_frame_actions(from, g, UNIFIED_DIM)?;
-            eprintln!(
-                "its action condition regrouped from {from} to {g} frames per latent frame (each new slot reads the old slots it spans)"
-            );
-        }
-        if widens {
-            model = model.widen_latent(config.dit.latent_channels)?;
-            eprintln!(
-                "its latent input widened from {source_channels} to {} channels (the new ones start unread)",
-                config.dit.latent_channels
-            );
-        }
-        if deepens {
-            model = model.deepen(config.dit.depth)?;
-            eprintln!(
-                "deepened from {source_depth} to {} blocks (the new ones start as the identity)",
-                config.dit.depth
-            );
-        }
-        if let Some(k) = adds_fourier {
-            model = model.with_fourier(k)?;
-            eprintln!(
-                "its per-frame condition read with {k} octaves of sinusoidal features (starting unread)"
-            );
-        }
-        if adds_cond_map {
-            eprintln!(
-                "a condition map of width {} added (its output starting at zero)",
-                config.dit.cond_map
-            );
-        }
-        if let Some((name, _)) = loaded.missing.iter().find(|(name, _)| {
-            !(adds_position && name.starts_with("position_in")
-                || adds_cond_map && name.starts_with("cond_map"))
-        }) {
-            bail!("{}: no tensor `{name}`", path.display());
-        }
+    } else if let (Some(dir), Some(plan)) = (&args.init, &init_plan) {
+        model = plan.load(dir, &config.dit, model, &device)?;
         // The checkpoint's weights are its EMA weights, so both start from them.
         ema = ema_update(ema, &model.valid(), 0.0);
-        eprintln!(
-            "fine-tuning from {}{}",
-            dir.display(),
-            match (adds_position, splits_frame_embed) {
-                (true, true) => " (position input added at zero; UniT features split per frame)",
-                (true, false) => " (position input added, starting at zero)",
-                (false, true) =>
-                    " (UniT features split per frame, each a copy of the shared weights)",
-                (false, false) => "",
-            }
-        );
+        eprintln!("fine-tuning from {}", dir.display());
     } else {
         if args.cross_attention_zero_init {
             model = model.with_zero_cross_attention()?;

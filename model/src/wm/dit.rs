@@ -142,20 +142,25 @@ pub struct CondMap {
 }
 
 impl CondMap {
-    /// `[B, t·hp·wp, D]`: each token's term from its frame's condition embedding `e [B, t, D]`.
-    fn forward(&self, e: Tensor<3>, [t, hp, wp]: [usize; 3]) -> Tensor<3> {
+    /// `[B, t·hp·wp, D]`: each token's term from its position features `pos [t·hp·wp, P]`
+    /// ([`position_features`]) and its frame's condition embedding `e [B, t, D]`.
+    fn forward(&self, pos: Tensor<2>, e: Tensor<3>, [t, hp, wp]: [usize; 3]) -> Tensor<3> {
         let [b, _, _] = e.dims();
         let hw = hp * wp;
-        let features = wmunit_kernels::dit::position_features(t, hp, wp);
-        let features = Tensor::<2>::from_data(
-            TensorData::new(features, [t * hw, POSITION_FEATURES]),
-            &e.device(),
-        );
         let k = self.position.weight.dims()[1];
-        let at = self.position.forward(features).reshape([1, t, hw, k]);
+        let at = self.position.forward(pos).reshape([1, t, hw, k]);
         let by = self.condition.forward(e).unsqueeze_dim::<4>(2);
         self.out.forward((at * by).reshape([b, t * hw, k]))
     }
+}
+
+/// The tokens' position features `[t·hp·wp, P]` for a grid of `t` frames of `hp × wp` tokens.
+fn position_features([t, hp, wp]: [usize; 3], device: &Device) -> Tensor<2> {
+    let features = wmunit_kernels::dit::position_features(t, hp, wp);
+    Tensor::from_data(
+        TensorData::new(features, [t * hp * wp, POSITION_FEATURES]),
+        device,
+    )
 }
 
 #[derive(Module, Debug)]
@@ -731,21 +736,20 @@ impl Dit {
             tokens =
                 (tokens.reshape([b, t, hw, d]) + ctx.unsqueeze_dim::<4>(1)).reshape([b, t * hw, d]);
         }
-        if let Some(pi) = &self.position_in {
-            let features = wmunit_kernels::dit::position_features(t, h / p, w / p);
-            let features = Tensor::<2>::from_data(
-                TensorData::new(features, [t * (h / p) * (w / p), POSITION_FEATURES]),
-                &tokens.device(),
-            );
-            tokens = tokens + pi.forward(features).unsqueeze_dim::<3>(0);
+        let grid = [t, h / p, w / p];
+        // Read by the position input and the condition map: made once for both.
+        let positions = (self.position_in.is_some() || self.cond_map.is_some())
+            .then(|| position_features(grid, &tokens.device()));
+        if let (Some(pi), Some(pos)) = (&self.position_in, &positions) {
+            tokens = tokens + pi.forward(pos.clone()).unsqueeze_dim::<3>(0);
         }
 
         let mut e = self
             .time_embed
             .silu(time_features(tau.reshape([b * t])).reshape([b, t, TIME_FEATURES]));
         if let Some(c) = self.frame_condition(cond) {
-            if let Some(map) = &self.cond_map {
-                tokens = tokens + map.forward(c.clone(), [t, h / p, w / p]);
+            if let (Some(map), Some(pos)) = (&self.cond_map, positions) {
+                tokens = tokens + map.forward(pos, c.clone(), grid);
             }
             e = e + c;
         }
@@ -754,12 +758,7 @@ impl Dit {
             (Some(mlp), Some(c)) => Some(mlp.silu(c.clone())),
             _ => None,
         };
-        let rope = Rope::grid(
-            [t, h / p, w / p],
-            d / cfg.heads,
-            cfg.rope_theta,
-            &tokens.device(),
-        );
+        let rope = Rope::grid(grid, d / cfg.heads, cfg.rope_theta, &tokens.device());
         for block in &self.blocks {
             tokens = block.forward(tokens, e.clone(), context.clone(), &rope);
         }
