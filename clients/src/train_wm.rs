@@ -36,13 +36,13 @@ use wmunit_video::Frame;
 
 use crate::latent_store::{EpisodeLatents, LatentStore};
 use init_plan::InitPlan;
-
-mod init_plan;
 use wmunit_model::distributed::{Collective, all_reduce_mean, rows_of, select};
 use wmunit_train::{
     Evaluation, Gradients, Progress, RunState, Schedule, Settings, Task, TrainLoop, resume_files,
     write_atomic,
 };
+
+mod init_plan;
 
 #[derive(Args)]
 pub struct WmArgs {
@@ -991,11 +991,11 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         }
         ema = WorldModel::load(&args.out, &plain)?.into_dit();
         restored.announce(&args.out, step);
-    } else if let (Some(dir), Some(plan)) = (&args.init, &init_plan) {
-        model = plan.load(dir, &config.dit, model, &device)?;
+    } else if let Some(plan) = &init_plan {
+        model = plan.load(&config.dit, model, &device)?;
         // The checkpoint's weights are its EMA weights, so both start from them.
         ema = ema_update(ema, &model.valid(), 0.0);
-        eprintln!("fine-tuning from {}", dir.display());
+        eprintln!("fine-tuning from {}", plan.dir().display());
     } else {
         if args.cross_attention_zero_init {
             model = model.with_zero_cross_attention()?;

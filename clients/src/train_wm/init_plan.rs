@@ -1,9 +1,10 @@
 //! How an `--init` checkpoint becomes the DiT a run trains: the parts the flags may add to it
 //! (each starting as a no-op, so the loaded model computes what the checkpoint did), the
 //! reshapes applied after loading, and the flags refused because they would change what the
-//! checkpoint learned. Refusals happen here, before anything is loaded or written.
+//! checkpoint learned. [`InitPlan::new`] refuses before any model is built, so a refused run
+//! writes nothing.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::bail;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -15,6 +16,8 @@ use wmunit_model::wm::{CondMode, DitConfig, WmConfig};
 use super::{WmArgs, init_temporal_factor};
 
 pub(super) struct InitPlan {
+    /// The checkpoint's directory.
+    dir: PathBuf,
     /// The checkpoint's DiT as saved, with the added parts: what its file is loaded into.
     source: DitConfig,
     adds_position: bool,
@@ -28,19 +31,19 @@ pub(super) struct InitPlan {
 
 /// A part `--init` may add where the checkpoint has none (`has` at its default) and
 /// `can_add`, never change once there: `Ok(true)` where `asked` adds it (now in `has`),
-/// `Ok(false)` where it agrees or is not asked, `Err(())` where it would change it.
+/// `Ok(false)` where it agrees or is not asked, `Err(had)` where it would change `had`.
 fn adds<T: Copy + PartialEq + Default>(
     asked: Option<T>,
     has: &mut T,
     can_add: bool,
-) -> Result<bool, ()> {
+) -> Result<bool, T> {
     match asked.filter(|a| a != has) {
         None => Ok(false),
         Some(a) if *has == T::default() && can_add => {
             *has = a;
             Ok(true)
         }
-        Some(_) => Err(()),
+        Some(_) => Err(*has),
     }
 }
 
@@ -132,8 +135,8 @@ impl InitPlan {
             cross,
             what,
         )?;
-        // The DiT's shape is a new model's choice, but for its depth: `--depth` asks deeper
-        // than the checkpoint's is deepened after loading.
+        // The DiT's shape is a new model's choice, except its depth: a checkpoint given a
+        // larger `--depth` is deepened after loading.
         for (flag, asked, has) in [
             ("hidden", args.hidden, config.dit.hidden),
             ("heads", args.heads, config.dit.heads),
@@ -150,13 +153,12 @@ impl InitPlan {
         let dit = &mut config.dit;
         let can_add = dit.frame_cond_dim > 0;
         let adds_position =
-            adds(args.position_input, &mut dit.position_input, true).or_else(|()| {
+            adds(args.position_input, &mut dit.position_input, true).or_else(|_| {
                 bail!("--init {name} has a position input, --position-input false cannot drop it")
             })?;
-        let adds_cond_map = adds(args.cond_map, &mut dit.cond_map, can_add).or_else(|()| {
+        let adds_cond_map = adds(args.cond_map, &mut dit.cond_map, can_add).or_else(|had| {
             bail!(
-                "--init {name} has a condition map of {} on a per-frame condition of {} values; --cond-map {} can only add one where there is none and a per-frame condition",
-                dit.cond_map,
+                "--init {name} has a condition map of {had} on a per-frame condition of {} values; --cond-map {} can only add one where there is none and a per-frame condition",
                 dit.frame_cond_dim,
                 args.cond_map.unwrap_or(0)
             )
@@ -164,10 +166,9 @@ impl InitPlan {
         // Sinusoidal condition features are added after any reshaping of the condition
         // ([`Dit::with_fourier`]).
         let adds_fourier = adds(args.frame_cond_fourier, &mut dit.frame_cond_fourier, can_add)
-            .or_else(|()| {
+            .or_else(|had| {
                 bail!(
-                    "--init {name} reads its per-frame condition with {} octaves of {} values; --frame-cond-fourier {} can only add octaves to one read without them",
-                    source.frame_cond_fourier,
+                    "--init {name} reads its per-frame condition with {had} octaves of {} values; --frame-cond-fourier {} can only add octaves to one read without them",
                     dit.frame_cond_dim,
                     args.frame_cond_fourier.unwrap_or(0)
                 )
@@ -234,6 +235,7 @@ impl InitPlan {
             dit.frame_cond_dim *= frames;
         }
         Ok(InitPlan {
+            dir: dir.to_path_buf(),
             source,
             adds_position,
             adds_cond_map,
@@ -243,17 +245,21 @@ impl InitPlan {
         })
     }
 
-    /// Loads the checkpoint `dir` and reshapes it into `target` (the config [`InitPlan::new`]
-    /// made). `fresh` is this run's seeded initialisation of `target`: the file is loaded into
-    /// it where no reshape is needed, so the added parts start from its draws.
+    /// The checkpoint's directory.
+    pub(super) fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Loads the checkpoint and reshapes it into `target` (the config [`InitPlan::new`] made).
+    /// `fresh` is this run's seeded initialisation of `target`: the file is loaded into it
+    /// where no reshape is needed, so the added parts start from its draws.
     pub(super) fn load(
         &self,
-        dir: &Path,
         target: &DitConfig,
         fresh: Dit,
         device: &Device,
     ) -> anyhow::Result<Dit> {
-        let path = dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
+        let path = self.dir.join(wmunit_model::wm::pipeline::MODEL_FILE);
         let s = &self.source;
         let widens = s.latent_channels != target.latent_channels;
         let deepens = s.depth != target.depth;

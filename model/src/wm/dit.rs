@@ -738,8 +738,9 @@ impl Dit {
         }
         let grid = [t, h / p, w / p];
         // Read by the position input and the condition map: made once for both.
-        let positions = (self.position_in.is_some() || self.cond_map.is_some())
-            .then(|| position_features(grid, &tokens.device()));
+        let maps = self.cond_map.is_some() && cond.per_frame.is_some();
+        let positions =
+            (self.position_in.is_some() || maps).then(|| position_features(grid, &tokens.device()));
         if let (Some(pi), Some(pos)) = (&self.position_in, &positions) {
             tokens = tokens + pi.forward(pos.clone()).unsqueeze_dim::<3>(0);
         }
