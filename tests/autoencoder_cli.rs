@@ -298,6 +298,19 @@ fn train_reconstruct_and_evaluate_an_autoencoder() {
     };
     let parts_found = found(&by_motion["moving"]) + found(&by_motion["still"]);
     assert!((parts_found - found(whole)).abs() < 1e-9, "{by_motion:?}");
+    // The visible-area buckets split the same object frames, and their found shares add up too.
+    let by_area = section["reconstruction_by_visible_area"]
+        .as_array()
+        .unwrap();
+    assert_eq!(by_area.len(), 4);
+    assert_eq!(by_area[0]["min_px"], 3);
+    let bucket_frames: u64 = by_area.iter().map(|b| b["frames"].as_u64().unwrap()).sum();
+    assert_eq!(bucket_frames, whole["object_frames"].as_u64().unwrap());
+    let bucket_found: f64 = by_area
+        .iter()
+        .map(|b| b["found"].as_f64().unwrap_or(0.0) * b["frames"].as_f64().unwrap())
+        .sum();
+    assert!((bucket_found - found(whole)).abs() < 1e-9, "{by_area:?}");
     assert!(
         by_colour.keys().all(|name| wmunit_data::tabletop::COLOURS
             .iter()

@@ -755,6 +755,12 @@ fn train_world_models_and_run_the_demos() {
                 .unwrap();
             assert!(found_error < 1.0, "{e}");
             assert_eq!(e["object_per_chunk"].as_array().unwrap().len(), 2);
+            // Each chunk's visible-area buckets split its object frames.
+            for chunk in e["object_per_chunk"].as_array().unwrap() {
+                let by_area = chunk["by_visible_area"].as_array().unwrap();
+                let frames: u64 = by_area.iter().map(|b| b["frames"].as_u64().unwrap()).sum();
+                assert_eq!(frames, chunk["frames"].as_u64().unwrap(), "{chunk}");
+            }
         }
         std::fs::remove_file(&out).unwrap();
         // Episodes too short for the chunks asked for: refused, and no report is left.

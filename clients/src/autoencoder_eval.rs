@@ -30,6 +30,9 @@ use wmunit_model::wm::{Autoencoder, codec};
 use wmunit_video::Frame;
 
 use crate::effector_position::{SEARCH, locate};
+use crate::object_position::{
+    VisibleFound, VisibleTally, centroid, describe_visible, paint_pixels,
+};
 use crate::tabletop_truth::{EpisodeTruth, Localisation, LocalisationSum, Tabletop};
 
 #[derive(Args)]
@@ -90,6 +93,10 @@ pub struct DatasetReport {
     /// what moves within it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reconstruction_by_motion: Option<BTreeMap<String, Localisation>>,
+    /// Benchmark datasets: the task object found in the reconstructions, its frames split by
+    /// how many of its pixels the detector sees in the dataset frame (`VISIBLE_BUCKETS`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reconstruction_by_visible_area: Option<Vec<VisibleFound>>,
     /// The same locators on the dataset's own frames (their own error).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub locators_on_truth: Option<Localisation>,
@@ -194,6 +201,12 @@ fn describe(s: &DatasetReport) -> String {
         if let Some(by) = &s.reconstruction_by_motion {
             line += &objects_found("moving or still", by, 1);
         }
+        if let Some(by) = &s.reconstruction_by_visible_area {
+            line += &format!(
+                "\n  task object found, by its pixels in the dataset frame: {}",
+                describe_visible(by)
+            );
+        }
     }
     line
 }
@@ -232,6 +245,7 @@ fn evaluate_dataset(
     let (mut recon_loc, mut truth_loc) = (LocalisationSum::default(), LocalisationSum::default());
     let mut by_colour: BTreeMap<String, LocalisationSum> = BTreeMap::new();
     let (mut moving_loc, mut still_loc) = (LocalisationSum::default(), LocalisationSum::default());
+    let mut by_area = VisibleTally::default();
     let (mut elsewhere_found, mut elsewhere_frames) = (0usize, 0usize);
     let mut coding = Summary::default();
     let (mut masked, mut pixels, mut frames_total) = (0usize, 0usize, 0usize);
@@ -305,6 +319,12 @@ fn evaluate_dataset(
                 sum.merge(&part);
                 episode_loc.merge(&part);
             }
+            for k in 0..len {
+                by_area.add(
+                    paint_pixels(&frames[k], t.colour),
+                    centroid(&reconstruction[k], t.colour).is_some(),
+                );
+            }
             recon_loc.merge(&episode_loc);
             by_colour
                 .entry(colour_name(t.colour))
@@ -366,6 +386,7 @@ fn evaluate_dataset(
                 ("still".to_string(), still_loc.finish()),
             ])
         }),
+        reconstruction_by_visible_area: tabletop.as_ref().map(|_| by_area.finish()),
         locators_on_truth: tabletop.as_ref().map(|_| truth_loc.finish()),
         effector_found_elsewhere: (elsewhere_frames > 0)
             .then(|| elsewhere_found as f64 / elsewhere_frames as f64),

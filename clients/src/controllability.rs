@@ -38,7 +38,9 @@ use wmunit_video::Frame;
 
 use crate::effector_position::{SEARCH, locate};
 use crate::generator::Generator;
-use crate::object_position::centroid;
+use crate::object_position::{
+    VisibleFound, VisibleTally, centroid, describe_visible, paint_pixels,
+};
 use crate::tabletop_truth::{EpisodeTruth, Tabletop};
 
 /// τ values of the action loss gap (τ = 1 is data): the buckets below 0.5 are where the
@@ -112,6 +114,9 @@ pub struct FromTruth {
     pub object_found: Option<f64>,
     /// The same per chunk.
     pub object_found_per_chunk: Vec<Option<f64>>,
+    /// Both chunks' frames split by how much of the object the dataset frame shows.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub object_by_visible_area: Vec<VisibleFound>,
 }
 
 /// A paired difference and the two sides it comes from.
@@ -155,6 +160,9 @@ pub struct ObjectChunk {
     pub found: Option<f64>,
     /// Mean distance (px) from where the detector finds it in the dataset frame.
     pub error_px: Option<f64>,
+    /// The share found, the frames split by how much of the object the dataset frame shows.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub by_visible_area: Vec<VisibleFound>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -317,6 +325,7 @@ struct ObjectSum {
     frames: usize,
     found: usize,
     error: f64,
+    by_area: VisibleTally,
 }
 
 /// Scores generated videos of one embodiment; `generate` runs rollouts (a model in-process, a
@@ -391,10 +400,13 @@ pub fn score_videos(
                 swap_track.add(&s[i], t, f);
                 if let Some((rx, ry)) = centroid(&ep.frames[f], t.colour) {
                     objects[c].frames += 1;
-                    if let Some((x, y)) = centroid(&o[i], t.colour) {
+                    let found = centroid(&o[i], t.colour);
+                    if let Some((x, y)) = found {
                         objects[c].found += 1;
                         objects[c].error += (x - rx).hypot(y - ry);
                     }
+                    let visible = paint_pixels(&ep.frames[f], t.colour);
+                    objects[c].by_area.add(visible, found.is_some());
                 }
             }
         }
@@ -430,6 +442,7 @@ pub fn score_videos(
                     frames: o.frames,
                     found: (o.frames > 0).then(|| o.found as f64 / o.frames as f64),
                     error_px: (o.found > 0).then(|| o.error / o.found as f64),
+                    by_visible_area: o.by_area.finish(),
                 })
                 .collect()
         } else {
@@ -565,9 +578,10 @@ pub fn from_truth(
                         track.add(frame, tt, f);
                         if centroid(&ep.frames[f], tt.colour).is_some() {
                             chunk_objects.frames += 1;
-                            if centroid(frame, tt.colour).is_some() {
-                                chunk_objects.found += 1;
-                            }
+                            let found = centroid(frame, tt.colour).is_some();
+                            chunk_objects.found += usize::from(found);
+                            let visible = paint_pixels(&ep.frames[f], tt.colour);
+                            chunk_objects.by_area.add(visible, found);
                         }
                     }
                 }
@@ -584,6 +598,13 @@ pub fn from_truth(
                     objects.iter().map(|o| o.frames).sum(),
                 ),
                 object_found_per_chunk: objects.iter().map(|o| share(o.found, o.frames)).collect(),
+                object_by_visible_area: if with_truth {
+                    let mut all = VisibleTally::default();
+                    objects.iter().for_each(|o| all.merge(&o.by_area));
+                    all.finish()
+                } else {
+                    Vec::new()
+                },
             })
         })
         .collect()
@@ -770,10 +791,11 @@ fn print_summary(r: &EmbodimentReport) {
     }
     for (c, o) in r.object_per_chunk.iter().enumerate() {
         eprintln!(
-            "    chunk {c}: object found {} of {} frames, {}",
+            "    chunk {c}: object found {} of {} frames, {}; by its pixels in the dataset frame: {}",
             o.found.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
             o.frames,
-            o.error_px.map_or("-".into(), |e| format!("{e:.2} px"))
+            o.error_px.map_or("-".into(), |e| format!("{e:.2} px")),
+            describe_visible(&o.by_visible_area)
         );
     }
     for f in &r.from_truth {
@@ -785,12 +807,13 @@ fn print_summary(r: &EmbodimentReport) {
         let pct = |o: Option<f64>| o.map_or("-".into(), |o| format!("{:.1}%", 100.0 * o));
         let chunks: Vec<String> = f.object_found_per_chunk.iter().map(|o| pct(*o)).collect();
         eprintln!(
-            "    {what}: PSNR {:.2} ± {:.2} dB, effector found {}, object found {} (per chunk {})",
+            "    {what}: PSNR {:.2} ± {:.2} dB, effector found {}, object found {} (per chunk {}; by its pixels in the dataset frame: {})",
             f.psnr_db.mean,
             f.psnr_db.ci95,
             pct(f.effector.as_ref().map(|e| e.found)),
             pct(f.object_found),
-            chunks.join(" / ")
+            chunks.join(" / "),
+            describe_visible(&f.object_by_visible_area)
         );
     }
 }

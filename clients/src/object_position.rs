@@ -4,6 +4,7 @@
 //! the detector's own bias cancels; a frame where the object is not found in the generated
 //! video (it faded or was never drawn) counts as a miss, reported apart from the error.
 
+use serde::{Deserialize, Serialize};
 use wmunit_data::tabletop::{COLOURS, Scene, Task};
 use wmunit_video::Frame;
 
@@ -34,6 +35,73 @@ fn is_paint(p: [u8; 3], paint: [f32; 3]) -> bool {
         && (max - min) / max >= MIN_SATURATION
 }
 
+/// Lower bounds (px) of the buckets that split the task object's frames by how much of it the
+/// detector sees in the reference frame: a block the agent mostly covers leaves a sliver whose
+/// few pixels blur below the detector's count, a whole block does not.
+pub const VISIBLE_BUCKETS: [usize; 4] = [MIN_PIXELS, 8, 16, 32];
+
+/// The object found, per bucket of [`VISIBLE_BUCKETS`]: frames whose reference shows
+/// `min_px..=max_px` paint pixels (`max_px` none: no bound) and the share found in them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VisibleFound {
+    pub min_px: usize,
+    pub max_px: Option<usize>,
+    pub frames: usize,
+    pub found: Option<f64>,
+}
+
+/// Counts behind [`VisibleFound`].
+#[derive(Debug, Clone, Default)]
+pub struct VisibleTally {
+    frames: [usize; VISIBLE_BUCKETS.len()],
+    found: [usize; VISIBLE_BUCKETS.len()],
+}
+
+impl VisibleTally {
+    /// A frame whose reference shows `reference_px` paint pixels; `found`: the detector finds
+    /// the object in the frame scored. Frames below the detector's count are not counted.
+    pub fn add(&mut self, reference_px: usize, found: bool) {
+        if let Some(b) = VISIBLE_BUCKETS.iter().rposition(|&lo| reference_px >= lo) {
+            self.frames[b] += 1;
+            self.found[b] += usize::from(found);
+        }
+    }
+
+    pub fn merge(&mut self, other: &VisibleTally) {
+        for b in 0..VISIBLE_BUCKETS.len() {
+            self.frames[b] += other.frames[b];
+            self.found[b] += other.found[b];
+        }
+    }
+
+    pub fn finish(&self) -> Vec<VisibleFound> {
+        (0..VISIBLE_BUCKETS.len())
+            .map(|b| VisibleFound {
+                min_px: VISIBLE_BUCKETS[b],
+                max_px: VISIBLE_BUCKETS.get(b + 1).map(|next| next - 1),
+                frames: self.frames[b],
+                found: (self.frames[b] > 0).then(|| self.found[b] as f64 / self.frames[b] as f64),
+            })
+            .collect()
+    }
+}
+
+/// One line of [`VisibleFound`]s: "3-7 px 20.5% of 44, …".
+pub fn describe_visible(by: &[VisibleFound]) -> String {
+    let each: Vec<String> = by
+        .iter()
+        .map(|v| {
+            let range = match v.max_px {
+                Some(hi) => format!("{}-{hi}", v.min_px),
+                None => format!("{}+", v.min_px),
+            };
+            let pct = v.found.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f));
+            format!("{range} px {pct} of {}", v.frames)
+        })
+        .collect();
+    each.join(", ")
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PositionError {
     /// Mean centroid distance in pixels over the frames where both videos show the object.
@@ -52,6 +120,16 @@ pub fn task_colour(scene: &Scene) -> [f32; 3] {
 
 /// Centroid `(x, y)` of the pixels of paint `colour`, if there are enough of them.
 pub fn centroid(frame: &Frame, colour: [f32; 3]) -> Option<(f64, f64)> {
+    let (sx, sy, n) = paint_sums(frame, colour);
+    (n >= MIN_PIXELS).then(|| (sx / n as f64, sy / n as f64))
+}
+
+/// How many pixels of `frame` have paint `colour` (what the detector sees of the object).
+pub fn paint_pixels(frame: &Frame, colour: [f32; 3]) -> usize {
+    paint_sums(frame, colour).2
+}
+
+fn paint_sums(frame: &Frame, colour: [f32; 3]) -> (f64, f64, usize) {
     let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
     for (x, y, p) in frame.enumerate_pixels() {
         if is_paint(p.0, colour) {
@@ -60,7 +138,7 @@ pub fn centroid(frame: &Frame, colour: [f32; 3]) -> Option<(f64, f64)> {
             n += 1;
         }
     }
-    (n >= MIN_PIXELS).then(|| (sx / n as f64, sy / n as f64))
+    (sx, sy, n)
 }
 
 /// The error of `generated` against `truth` (frame i against frame i); `None` when the object
@@ -129,6 +207,41 @@ mod tests {
     }
 
     #[test]
+    fn visible_areas_fall_in_their_buckets() {
+        let mut t = VisibleTally::default();
+        for (px, found) in [
+            (0, true),
+            (2, false),
+            (3, false),
+            (7, true),
+            (8, true),
+            (15, true),
+        ] {
+            t.add(px, found);
+        }
+        for (px, found) in [(16, true), (31, false), (32, true), (400, true)] {
+            t.add(px, found);
+        }
+        let got: Vec<(usize, Option<usize>, usize, Option<f64>)> = t
+            .finish()
+            .into_iter()
+            .map(|v| (v.min_px, v.max_px, v.frames, v.found))
+            .collect();
+        let want = vec![
+            (3, Some(7), 2, Some(0.5)),
+            (8, Some(15), 2, Some(1.0)),
+            (16, Some(31), 2, Some(0.5)),
+            (32, None, 2, Some(1.0)),
+        ];
+        assert_eq!(got, want);
+        let mut merged = VisibleTally::default();
+        merged.merge(&t);
+        merged.merge(&VisibleTally::default());
+        assert_eq!(merged.finish(), t.finish());
+        assert!(describe_visible(&t.finish()).starts_with("3-7 px 50.0% of 2, 8-15 px"));
+    }
+
+    #[test]
     fn finds_the_object_and_measures_its_displacement() {
         let red = COLOURS[0].1;
         let paint = [150, 35, 30]; // red at three quarters of its brightness
@@ -141,6 +254,7 @@ mod tests {
             frame_with_square(10, 8, paint),
         ];
         assert_eq!(centroid(&truth[0], red), Some((5.5, 5.5)));
+        assert_eq!(paint_pixels(&truth[0], red), 16);
         let e = position_error(&generated, &truth, red).unwrap();
         assert!((e.mean_px - 2.0).abs() < 1e-12, "{e:?}"); // (0 + 4) / 2
         assert_eq!(e.found, 1.0);
