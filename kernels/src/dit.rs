@@ -278,9 +278,10 @@ impl CpuDit {
 
         // The modulation row of token row r: its sample's frame.
         let frame_of = |r: usize| (r / s) * t + (r % s) / hw;
-        // The tokens' position features, read by the position input and the condition map.
-        let positions = (self.position_in.is_some() || self.cond_map.is_some())
-            .then(|| position_features(t, hp, wp));
+        // The tokens' position features, read by the position input and by the condition map
+        // when there is a per-frame condition to place (as in the burn forward).
+        let maps = self.cond_map.is_some() && input.per_frame.is_some();
+        let positions = (self.position_in.is_some() || maps).then(|| position_features(t, hp, wp));
         if let (Some(pi), Some(positions)) = (&self.position_in, &positions) {
             // The same [T·hw, D] rows for every sample.
             let pos = pi.apply(positions);

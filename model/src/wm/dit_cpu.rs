@@ -199,16 +199,20 @@ mod tests {
             cond_bottleneck,
             fourier,
             cond_map,
+            dropped,
         ) in [
-            (6, 0, false, false, 0, 0, 0),
-            (0, 5, false, false, 0, 0, 0),
-            (6, 5, false, true, 0, 0, 0),
-            (0, 5, true, true, 0, 0, 0),
-            (0, 7, false, false, 3, 0, 0),
-            (0, 5, false, false, 0, 3, 0),
-            (0, 7, false, false, 3, 2, 0),
-            (0, 5, true, false, 0, 0, 6),
-            (0, 7, false, true, 3, 2, 4),
+            (6, 0, false, false, 0, 0, 0, false),
+            (0, 5, false, false, 0, 0, 0, false),
+            (6, 5, false, true, 0, 0, 0, false),
+            (0, 5, true, true, 0, 0, 0, false),
+            (0, 7, false, false, 3, 0, 0, false),
+            (0, 5, false, false, 0, 3, 0, false),
+            (0, 7, false, false, 3, 2, 0, false),
+            (0, 5, true, false, 0, 0, 6, false),
+            (0, 7, false, true, 3, 2, 4, false),
+            // A map without its per-frame condition (guidance's unconditional pass).
+            (0, 5, true, false, 0, 0, 6, true),
+            (0, 7, false, true, 3, 2, 4, true),
         ] {
             let cfg = DitConfig {
                 latent_channels: 4,
@@ -236,7 +240,7 @@ mod tests {
                 context: (context_dim > 0).then(|| {
                     Tensor::random([b, 5, context_dim], Distribution::Normal(0.0, 1.0), &device)
                 }),
-                per_frame: (frame_cond_dim > 0).then(|| {
+                per_frame: (frame_cond_dim > 0 && !dropped).then(|| {
                     Tensor::random(
                         [b, t, frame_cond_dim],
                         Distribution::Normal(0.0, 1.0),
