@@ -181,6 +181,28 @@ fn train_world_models_and_run_the_demos() {
         train("raw", &p("wm_noise_bad"), "1", &bad_noise),
         ExitCode::FAILURE
     );
+    // The objects' latent cells weighed in the loss: recorded in the config, and the step it
+    // takes differs from the same step without them (so the term reaches the gradient).
+    let (obj, no_obj) = (p("wm_raw_obj"), p("wm_raw_no_obj"));
+    let moving = ["--moving-weight", "1"];
+    let objects = ["--moving-weight", "1", "--object-weight", "4"];
+    assert_eq!(train("raw", &obj, "1", &objects), ExitCode::SUCCESS);
+    assert_eq!(train("raw", &no_obj, "1", &moving), ExitCode::SUCCESS);
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(&obj).join("config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["train_object_weight"].as_f64(), Some(4.0), "{cfg}");
+    assert_ne!(
+        weights(&obj),
+        weights(&no_obj),
+        "the object weight changed nothing"
+    );
+    let bad_objects = ["--object-weight=-1"];
+    assert_eq!(
+        train("raw", &p("wm_obj_bad"), "1", &bad_objects),
+        ExitCode::FAILURE
+    );
     // A fine-tune keeps the checkpoint's recipe but for the flags given: here group contexts,
     // whose rollouts then continue from the last generated latent.
     let grouped = p("wm_raw_grouped");

@@ -83,9 +83,10 @@ impl Tabletop {
         }))
     }
 
-    /// Episode `index` regenerated; `states` (the dataset's, `[frames, dim]`) must equal the
-    /// regenerated ones, so a dataset edited after generation is refused rather than misjudged.
-    pub fn truth(&self, index: usize, states: &[f32]) -> anyhow::Result<EpisodeTruth> {
+    /// Episode `index` regenerated with its agent and per-frame state vectors; `states` (the
+    /// dataset's, `[frames, dim]`) must equal the regenerated ones, so a dataset edited after
+    /// generation is refused rather than misjudged.
+    fn regenerate(&self, index: usize, states: &[f32]) -> anyhow::Result<Regenerated<'_>> {
         let Some(r) = self.records.get(&index) else {
             bail!(
                 "{}: episode {index} has no record in meta/{SCENES_FILE}",
@@ -112,6 +113,30 @@ impl Tabletop {
         let dim = r.embodiment.dim();
         let vectors: Vec<Vec<f32>> = ep.states.chunks_exact(dim).map(<[f32]>::to_vec).collect();
         let masks = render_masks(&ep.trajectory, &agent, &vectors, &r.config);
+        Ok(Regenerated {
+            record: r,
+            ep,
+            agent,
+            vectors,
+            masks,
+        })
+    }
+
+    /// Episode `index`'s exact masks per frame (see [`Tabletop::truth`] for `states`).
+    pub fn masks(&self, index: usize, states: &[f32]) -> anyhow::Result<Vec<FrameMasks>> {
+        Ok(self.regenerate(index, states)?.masks)
+    }
+
+    /// Episode `index` regenerated: its frames, masks, effector and object paths (`states` as
+    /// in [`Tabletop::masks`]).
+    pub fn truth(&self, index: usize, states: &[f32]) -> anyhow::Result<EpisodeTruth> {
+        let Regenerated {
+            record: r,
+            ep,
+            agent,
+            vectors,
+            masks,
+        } = self.regenerate(index, states)?;
         let px = f64::from(tabletop::scale(r.config.height));
         // Pixel `x` covers [x, x + 1) in the renderer's units: its centre is at x + 0.5.
         let to_px = |x: f64, y: f64| (x * px - 0.5, y * px - 0.5);
@@ -155,6 +180,15 @@ impl Tabletop {
             object,
         })
     }
+}
+
+/// An episode as [`Tabletop::regenerate`] rebuilds it.
+struct Regenerated<'a> {
+    record: &'a EpisodeRecord,
+    ep: tabletop::Episode,
+    agent: tabletop::Agent,
+    vectors: Vec<Vec<f32>>,
+    masks: Vec<FrameMasks>,
 }
 
 /// Sums behind a [`Localisation`].

@@ -27,7 +27,9 @@ use wmunit_model::wm::frames::frames_to_tensor;
 use wmunit_model::wm::pipeline::{AUTOENCODER_DIR, TOKENIZER_DIR};
 use wmunit_model::wm::readout::{ReadoutTarget, readout_loss};
 use wmunit_model::wm::ridge::{ReducedRank, Ridge, r_squared};
-use wmunit_model::wm::train::{ContextNoise, ema_update, flow_matching_losses_with};
+use wmunit_model::wm::train::{
+    ContextNoise, PositionWeights, ema_update, flow_matching_losses_with,
+};
 use wmunit_model::wm::{
     Autoencoder, ChunkBatch, CondMode, ContextSource, DitConfig, Method, RolloutSpec,
     SamplerConfig, UnitFeatures, WmConfig, WorldModel,
@@ -36,6 +38,7 @@ use wmunit_video::Frame;
 
 use crate::latent_store::{EpisodeLatents, LatentStore};
 use init_plan::InitPlan;
+use object_cells::ObjectCells;
 use wmunit_model::distributed::{Collective, all_reduce_mean, rows_of, select};
 use wmunit_train::{
     Evaluation, Gradients, Progress, RunState, Schedule, Settings, Task, TrainLoop, resume_files,
@@ -43,6 +46,7 @@ use wmunit_train::{
 };
 
 mod init_plan;
+mod object_cells;
 
 #[derive(Args)]
 pub struct WmArgs {
@@ -179,6 +183,11 @@ pub struct WmArgs {
     /// its change from the context relative to the sample's mean change (0 = plain loss).
     #[arg(long)]
     moving_weight: Option<f64>,
+    /// Weight added in the loss on the latent positions the benchmark's objects cover (each
+    /// counts `1 + λ·m + W`; exact masks from the datasets' scene records, so benchmark
+    /// datasets only; 0 = none). Recorded in the checkpoint's config.
+    #[arg(long)]
+    object_weight: Option<f64>,
     /// Condition readout: a linear head on each generated frame's condition embedding learns
     /// to predict `--readout-target` for that frame, with weight λ in the loss (0 = none). A new
     /// model with λ > 0 gets the head (training only; rollouts never read it); with `--init`,
@@ -250,6 +259,8 @@ pub struct Source {
     /// Training sources keep no frames (`frames` empty): the latents stand for them.
     episodes: Vec<LoadedEpisode>,
     latents: Option<LatentStore>,
+    /// With `--object-weight`: the latent cells the objects cover.
+    objects: Option<ObjectCells>,
 }
 
 impl Source {
@@ -484,6 +495,7 @@ fn load_sources(
                 norm,
                 episodes,
                 latents: Some(store),
+                objects: None,
             });
             continue;
         }
@@ -543,6 +555,7 @@ fn load_sources(
             norm,
             episodes,
             latents: Some(store),
+            objects: None,
         });
     }
     let size = size.context("no training data")?;
@@ -594,6 +607,7 @@ fn load_eval_sources(
             norm,
             episodes: loaded,
             latents: None,
+            objects: None,
         });
     }
     Ok(out)
@@ -884,6 +898,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
                 context: ContextSource::Frame,
                 train_group_context: 0.0,
                 train_moving_weight: 0.0,
+                train_object_weight: 0.0,
                 train_readout_weight: 0.0,
                 train_readout_target: readout_target,
                 train_action_noise: 0.0,
@@ -897,6 +912,7 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         (args.sample_context_noise, &mut config.context_noise),
         (args.group_context, &mut config.train_group_context),
         (args.moving_weight, &mut config.train_moving_weight),
+        (args.object_weight, &mut config.train_object_weight),
         (args.readout_weight, &mut config.train_readout_weight),
         (args.action_noise, &mut config.train_action_noise),
     ] {
@@ -1048,6 +1064,19 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
         args.eval_chunks * config.horizon,
     )?;
     let latent_shape = autoencoder.config.latent_shape(config.height, config.width);
+    let mut sources = sources;
+    if config.train_object_weight > 0.0 {
+        let started = Instant::now();
+        for s in &mut sources {
+            let grid = (latent_shape.1, latent_shape.2);
+            s.objects = Some(ObjectCells::load(&s.path, &s.episodes, (w, h), grid)?);
+        }
+        eprintln!(
+            "object masks of {} datasets on the latent grid in {:.0} s",
+            sources.len(),
+            started.elapsed().as_secs_f64()
+        );
+    }
     let mut task = WmTask {
         args: &args,
         config,
@@ -1132,6 +1161,7 @@ impl Task<Dit> for WmTask<'_> {
         let mut rng = Rng::derive(self.args.seed, "wm-batch", step as u64);
         let b = self.args.batch;
         let mut latents = Vec::with_capacity(b * (lat + 1) * per);
+        let mut objects = Vec::new();
         let mut chunks = ChunkBatch::new(hz, g);
         for i in 0..b {
             let s = &self.sources[(step * b + i) % self.sources.len()];
@@ -1145,6 +1175,12 @@ impl Task<Dit> for WmTask<'_> {
             let grouped =
                 config.train_group_context > 0.0 && rng.chance(config.train_group_context);
             s.chunk_latents(e, t, hz, g, grouped, &mut latents)?;
+            if config.train_object_weight > 0.0 {
+                s.objects
+                    .as_ref()
+                    .context("--object-weight: a training source without its object masks")?
+                    .chunk(e, t, hz, g, &mut objects);
+            }
             let (actions, mask) = ep.actions(&s.norm, t, hz)?;
             chunks.push_masked(
                 &actions,
@@ -1163,6 +1199,10 @@ impl Task<Dit> for WmTask<'_> {
         let latents =
             Tensor::<5>::from_data(TensorData::new(latents, [n, lat + 1, c, lh, lw]), device);
         let noise = Tensor::<5>::from_data(TensorData::new(noise, [n, lat, c, lh, lw]), device);
+        let objects = (config.train_object_weight > 0.0).then(|| {
+            Tensor::<5>::from_data(TensorData::new(objects, [n, lat, 1, lh, lw]), device)
+                * config.train_object_weight
+        });
         let context = (config.train_context_noise > 0.0).then(|| {
             let sigma = config.train_context_noise;
             let eps: Vec<f32> = (0..n * per).map(|_| rng.normal() as f32).collect();
@@ -1206,9 +1246,18 @@ impl Task<Dit> for WmTask<'_> {
         // on every rank.
         let collective = self.collective;
         let rows = rows_of(n, collective.world_size(), collective.rank());
-        let (chunks, cond_chunks, keep, tau, latents, noise, context) =
+        let (chunks, cond_chunks, keep, tau, latents, noise, context, objects) =
             if collective.world_size() == 1 || rows.is_empty() {
-                (chunks, cond_chunks, keep, tau, latents, noise, context)
+                (
+                    chunks,
+                    cond_chunks,
+                    keep,
+                    tau,
+                    latents,
+                    noise,
+                    context,
+                    objects,
+                )
             } else {
                 (
                     chunks.select(&rows),
@@ -1221,6 +1270,7 @@ impl Task<Dit> for WmTask<'_> {
                         tau: select(&c.tau, 1, &rows),
                         noise: shard5(c.noise, &rows),
                     }),
+                    objects.map(|o| shard5(o, &rows)),
                 )
             };
         if rows.is_empty() {
@@ -1257,7 +1307,10 @@ impl Task<Dit> for WmTask<'_> {
             &tau,
             noise,
             context.as_ref(),
-            config.train_moving_weight,
+            &PositionWeights {
+                moving: config.train_moving_weight,
+                objects,
+            },
         )
         .mean();
         let loss = match readout {

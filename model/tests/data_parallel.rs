@@ -16,7 +16,7 @@ use wmunit_data::UNIFIED_DIM;
 use wmunit_data::rng::Rng;
 use wmunit_model::distributed::{Collective, Single, TcpRank, all_reduce_gradients, threads};
 use wmunit_model::wm::dit::Dit;
-use wmunit_model::wm::train::flow_matching_losses_with;
+use wmunit_model::wm::train::{PositionWeights, flow_matching_losses_with};
 use wmunit_model::wm::{ChunkBatch, CondMode, DitConfig, UnitFeatures};
 
 const GRID: usize = 8;
@@ -122,7 +122,7 @@ impl Batch {
             &self.tau,
             t(self.noise.clone(), 1),
             None,
-            1.0,
+            &PositionWeights::moving(1.0),
         )
         .mean()
     }

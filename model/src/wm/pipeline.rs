@@ -94,6 +94,11 @@ pub struct WmConfig {
     /// plain flow-matching loss. Recorded for the checkpoint's history, unused by rollouts.
     #[serde(default)]
     pub train_moving_weight: f64,
+    /// Training loss weight added on the latent positions the benchmark's object masks cover
+    /// (the objects' visible pixels in any frame of the latent's group); 0 = none. Recorded for
+    /// the checkpoint's history, unused by rollouts.
+    #[serde(default)]
+    pub train_object_weight: f64,
     /// Training loss weight of the condition readout (`wm::readout`, needs
     /// `dit.readout_dim > 0`); 0 = none. Recorded for the checkpoint's history.
     #[serde(default)]
@@ -246,6 +251,12 @@ impl WorldModel {
             return bad(format!(
                 "train_moving_weight must be a finite number ≥ 0, got {}",
                 config.train_moving_weight
+            ));
+        }
+        if !(config.train_object_weight.is_finite() && config.train_object_weight >= 0.0) {
+            return bad(format!(
+                "train_object_weight must be a finite number ≥ 0, got {}",
+                config.train_object_weight
             ));
         }
         if !(config.train_readout_weight.is_finite() && config.train_readout_weight >= 0.0) {

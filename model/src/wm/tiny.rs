@@ -136,6 +136,7 @@ pub fn tiny_config_with(cond: CondMode, temporal_factor: usize) -> WmConfig {
         context: Default::default(),
         train_group_context: 0.0,
         train_moving_weight: 0.0,
+        train_object_weight: 0.0,
         train_readout_weight: 0.0,
         train_readout_target: Default::default(),
         train_action_noise: 0.0,

@@ -32,7 +32,15 @@ pub fn flow_matching_losses(
     tau: &[f64],
     noise: Tensor<5>,
 ) -> Tensor<1> {
-    flow_matching_losses_with(dit, latents, cond, tau, noise, None, 0.0)
+    flow_matching_losses_with(
+        dit,
+        latents,
+        cond,
+        tau,
+        noise,
+        None,
+        &PositionWeights::default(),
+    )
 }
 
 /// The conditioning latent noised to its own time per sample (context noise augmentation):
@@ -42,13 +50,33 @@ pub struct ContextNoise {
     pub noise: Tensor<5>,
 }
 
-/// [`flow_matching_losses`] with an optionally noised conditioning latent and a per-position
-/// weight that favours what moves: `w = 1 + λ·m`, where `m` is `|X_k − X_0|` averaged over
-/// channels and divided by its mean over the sample's positions (so `m` averages 1 whatever the
-/// latent scale). Where a few percent of the positions move, copying the context is the
-/// cheapest way to lower the plain loss; the weight makes the moving positions count `1 + λ·m`
-/// times as much. The weighted error is divided by the weights' mean, so `λ = 0` is the plain
-/// loss and the loss stays comparable across `λ`.
+/// Per-position weights of the flow-matching error: `w = 1 + λ·m + o`, where `m` is
+/// `|X_k − X_0|` averaged over channels and divided by its mean over the sample's positions (so
+/// `m` averages 1 whatever the latent scale; [`moving_weights`]) and `o` is a weight given from
+/// outside, e.g. λ_o on the latent positions that the benchmark's object masks cover. Where a few
+/// percent of the positions move, copying the context is the cheapest way to lower the plain
+/// loss; the weights make the moving positions (and the objects) count more.
+#[derive(Debug, Clone, Default)]
+pub struct PositionWeights {
+    /// λ; 0 = no moving term.
+    pub moving: f64,
+    /// `o`, `[B, L, 1, h, w]` (the generated frames' positions), added to the weight.
+    pub objects: Option<Tensor<5>>,
+}
+
+impl PositionWeights {
+    /// The moving term alone.
+    pub fn moving(lambda: f64) -> PositionWeights {
+        PositionWeights {
+            moving: lambda,
+            objects: None,
+        }
+    }
+}
+
+/// [`flow_matching_losses`] with an optionally noised conditioning latent and per-position
+/// weights ([`PositionWeights`]). The weighted error is divided by the weights' mean, so no
+/// weights is the plain loss and the loss stays comparable across weights.
 pub fn flow_matching_losses_with(
     dit: &Dit,
     latents: Tensor<5>,
@@ -56,13 +84,19 @@ pub fn flow_matching_losses_with(
     tau: &[f64],
     noise: Tensor<5>,
     context: Option<&ContextNoise>,
-    moving_weight: f64,
+    weights: &PositionWeights,
 ) -> Tensor<1> {
     let [b, t, ..] = latents.dims();
     let hz = t - 1;
     let device = latents.device();
     let x0 = latents.clone().narrow(1, 0, 1);
-    let weight = (moving_weight > 0.0).then(|| moving_weights(&latents, moving_weight));
+    let moving = (weights.moving > 0.0).then(|| moving_weights(&latents, weights.moving));
+    let weight = match (moving, weights.objects.clone()) {
+        (None, None) => None,
+        (Some(m), None) => Some(m),
+        (None, Some(o)) => Some(o.detach() + 1.0),
+        (Some(m), Some(o)) => Some(m + o.detach()),
+    };
     let (x0, context_tau) = match context {
         Some(c) => {
             let t0: Vec<f32> = c.tau.iter().map(|&x| x as f32).collect();
@@ -179,7 +213,7 @@ mod tests {
                 &[0.2, 0.9],
                 noise.clone(),
                 Some(&context(t0)),
-                0.0,
+                &PositionWeights::default(),
             )
             .mean()
             .into_scalar::<f32>()
@@ -224,7 +258,7 @@ mod tests {
                 &[0.3, 0.7],
                 noise.clone(),
                 None,
-                lambda,
+                &PositionWeights::moving(lambda),
             )
             .into_data()
             .try_into_vec()
@@ -239,6 +273,56 @@ mod tests {
         assert!(
             (weighted[0] - plain[0]).abs() > 1e-6,
             "{weighted:?} {plain:?}"
+        );
+    }
+
+    #[test]
+    fn object_weights_add_to_the_moving_ones() {
+        let device = Device::flex();
+        let (m, latents, noise, cond) = fixture(&device);
+        let [b, t, _, h, w] = latents.dims();
+        let loss = |weights: PositionWeights| -> Vec<f32> {
+            flow_matching_losses_with(
+                m.dit(),
+                latents.clone(),
+                &cond,
+                &[0.3, 0.7],
+                noise.clone(),
+                None,
+                &weights,
+            )
+            .into_data()
+            .try_into_vec()
+            .unwrap()
+        };
+        let objects = |o: Tensor<5>, moving: f64| PositionWeights {
+            moving,
+            objects: Some(o),
+        };
+        let zeros = Tensor::<5>::zeros([b, t - 1, 1, h, w], &device);
+        let plain = loss(PositionWeights::default());
+        // No object anywhere, or the same weight everywhere, leaves the loss as it was.
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(close(&loss(objects(zeros.clone(), 0.0)), &plain));
+        assert!(close(&loss(objects(zeros.clone() + 3.0, 0.0)), &plain));
+        assert!(close(
+            &loss(objects(zeros.clone(), 2.0)),
+            &loss(PositionWeights::moving(2.0))
+        ));
+        // An object at one position of every generated frame changes each sample's loss.
+        let mut one = vec![0.0f32; b * (t - 1) * h * w];
+        for frame in one.chunks_exact_mut(h * w) {
+            frame[5] = 8.0;
+        }
+        let one = Tensor::<5>::from_data(TensorData::new(one, [b, t - 1, 1, h, w]), &device);
+        let weighted = loss(objects(one, 2.0));
+        let moving = loss(PositionWeights::moving(2.0));
+        assert!(
+            weighted
+                .iter()
+                .zip(&moving)
+                .all(|(x, y)| (x - y).abs() > 1e-6),
+            "{weighted:?} {moving:?}"
         );
     }
 
