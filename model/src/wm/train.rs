@@ -229,6 +229,26 @@ mod tests {
         assert!(diff < 1e-7, "{diff}");
     }
 
+    /// The per-sample losses of the fixture at τ 0.3 / 0.7 with `weights`.
+    fn weighted(
+        m: &WorldModel,
+        latents: &Tensor<5>,
+        noise: &Tensor<5>,
+        cond: &DitCondition,
+        weights: &PositionWeights,
+    ) -> Vec<f32> {
+        let losses = flow_matching_losses_with(
+            m.dit(),
+            latents.clone(),
+            cond,
+            &[0.3, 0.7],
+            noise.clone(),
+            None,
+            weights,
+        );
+        losses.into_data().try_into_vec().unwrap()
+    }
+
     #[test]
     fn moving_weights_favour_the_positions_that_change() {
         let device = Device::flex();
@@ -250,19 +270,14 @@ mod tests {
         assert!(w[32..].iter().all(|&x| (x - 1.0).abs() < 1e-6));
 
         let (m, latents, noise, cond) = fixture(&device);
-        let loss = |lambda: f64| -> Vec<f32> {
-            flow_matching_losses_with(
-                m.dit(),
-                latents.clone(),
+        let loss = |lambda: f64| {
+            weighted(
+                &m,
+                &latents,
+                &noise,
                 &cond,
-                &[0.3, 0.7],
-                noise.clone(),
-                None,
                 &PositionWeights::moving(lambda),
             )
-            .into_data()
-            .try_into_vec()
-            .unwrap()
         };
         let plain =
             flow_matching_losses(m.dit(), latents.clone(), &cond, &[0.3, 0.7], noise.clone());
@@ -281,20 +296,7 @@ mod tests {
         let device = Device::flex();
         let (m, latents, noise, cond) = fixture(&device);
         let [b, t, _, h, w] = latents.dims();
-        let loss = |weights: PositionWeights| -> Vec<f32> {
-            flow_matching_losses_with(
-                m.dit(),
-                latents.clone(),
-                &cond,
-                &[0.3, 0.7],
-                noise.clone(),
-                None,
-                &weights,
-            )
-            .into_data()
-            .try_into_vec()
-            .unwrap()
-        };
+        let loss = |weights: PositionWeights| weighted(&m, &latents, &noise, &cond, &weights);
         let objects = |o: Tensor<5>, moving: f64| PositionWeights {
             moving,
             objects: Some(o),
