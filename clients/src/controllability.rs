@@ -38,9 +38,7 @@ use wmunit_video::Frame;
 
 use crate::effector_position::{SEARCH, locate};
 use crate::generator::Generator;
-use crate::object_position::{
-    VisibleFound, VisibleTally, centroid, describe_visible, paint_pixels,
-};
+use crate::object_position::{VisibleFound, VisibleTally, centroid, describe_visible, sighting};
 use crate::tabletop_truth::{EpisodeTruth, Tabletop};
 
 /// τ values of the action loss gap (τ = 1 is data): the buckets below 0.5 are where the
@@ -398,14 +396,14 @@ pub fn score_videos(
                 on_truth.add(&ep.frames[f], t, f);
                 own_track.add(&o[i], t, f);
                 swap_track.add(&s[i], t, f);
-                if let Some((rx, ry)) = centroid(&ep.frames[f], t.colour) {
+                let (reference, visible) = sighting(&ep.frames[f], t.colour);
+                if let Some((rx, ry)) = reference {
                     objects[c].frames += 1;
                     let found = centroid(&o[i], t.colour);
                     if let Some((x, y)) = found {
                         objects[c].found += 1;
                         objects[c].error += (x - rx).hypot(y - ry);
                     }
-                    let visible = paint_pixels(&ep.frames[f], t.colour);
                     objects[c].by_area.add(visible, found.is_some());
                 }
             }
@@ -576,11 +574,11 @@ pub fn from_truth(
                     for (i, frame) in frames.iter().enumerate() {
                         let f = 1 + c * h + i;
                         track.add(frame, tt, f);
-                        if centroid(&ep.frames[f], tt.colour).is_some() {
+                        let (reference, visible) = sighting(&ep.frames[f], tt.colour);
+                        if reference.is_some() {
                             chunk_objects.frames += 1;
                             let found = centroid(frame, tt.colour).is_some();
                             chunk_objects.found += usize::from(found);
-                            let visible = paint_pixels(&ep.frames[f], tt.colour);
                             chunk_objects.by_area.add(visible, found);
                         }
                     }

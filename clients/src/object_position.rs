@@ -120,13 +120,19 @@ pub fn task_colour(scene: &Scene) -> [f32; 3] {
 
 /// Centroid `(x, y)` of the pixels of paint `colour`, if there are enough of them.
 pub fn centroid(frame: &Frame, colour: [f32; 3]) -> Option<(f64, f64)> {
-    let (sx, sy, n) = paint_sums(frame, colour);
-    (n >= MIN_PIXELS).then(|| (sx / n as f64, sy / n as f64))
+    sighting(frame, colour).0
 }
 
 /// How many pixels of `frame` have paint `colour` (what the detector sees of the object).
 pub fn paint_pixels(frame: &Frame, colour: [f32; 3]) -> usize {
-    paint_sums(frame, colour).2
+    sighting(frame, colour).1
+}
+
+/// [`centroid`] and [`paint_pixels`] from one pass over the frame.
+pub fn sighting(frame: &Frame, colour: [f32; 3]) -> (Option<(f64, f64)>, usize) {
+    let (sx, sy, n) = paint_sums(frame, colour);
+    let centre = (n >= MIN_PIXELS).then(|| (sx / n as f64, sy / n as f64));
+    (centre, n)
 }
 
 fn paint_sums(frame: &Frame, colour: [f32; 3]) -> (f64, f64, usize) {

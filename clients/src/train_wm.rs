@@ -1067,8 +1067,8 @@ pub fn run(args: WmArgs) -> anyhow::Result<()> {
     let mut sources = sources;
     if config.train_object_weight > 0.0 {
         let started = Instant::now();
+        let grid = (latent_shape.1, latent_shape.2);
         for s in &mut sources {
-            let grid = (latent_shape.1, latent_shape.2);
             s.objects = Some(ObjectCells::load(&s.path, &s.episodes, (w, h), grid)?);
         }
         eprintln!(
