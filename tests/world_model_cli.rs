@@ -783,6 +783,22 @@ fn train_world_models_and_run_the_demos() {
                 let frames: u64 = by_area.iter().map(|b| b["frames"].as_u64().unwrap()).sum();
                 assert_eq!(frames, chunk["frames"].as_u64().unwrap(), "{chunk}");
             }
+            // The pooled share is the chunks' found frames over their object frames.
+            let (found, frames) =
+                e["object_per_chunk"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .fold((0.0, 0.0), |(f, n), c| {
+                        let k = c["frames"].as_f64().unwrap();
+                        (f + c["found"].as_f64().unwrap_or(0.0) * k, n + k)
+                    });
+            if frames > 0.0 {
+                let pooled = e["object_found_pooled"].as_f64().unwrap();
+                assert!((pooled - found / frames).abs() < 1e-9, "{e}");
+            } else {
+                assert!(e.get("object_found_pooled").is_none(), "{e}");
+            }
         }
         std::fs::remove_file(&out).unwrap();
         // Episodes too short for the chunks asked for: refused, and no report is left.

@@ -163,6 +163,17 @@ pub struct ObjectChunk {
     pub by_visible_area: Vec<VisibleFound>,
 }
 
+/// The share of the task object's frames where it is found, over all `chunks` together: each
+/// chunk weighs by its frames, not equally.
+pub fn pooled_found(chunks: &[ObjectChunk]) -> Option<f64> {
+    let frames: usize = chunks.iter().map(|c| c.frames).sum();
+    let found: f64 = chunks
+        .iter()
+        .filter_map(|c| c.found.map(|f| f * c.frames as f64))
+        .sum();
+    (frames > 0).then(|| found / frames as f64)
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EmbodimentReport {
     pub dataset: String,
@@ -183,6 +194,11 @@ pub struct EmbodimentReport {
     pub seed_minus_swap_db: Aggregate,
     pub effector: Option<EffectorReport>,
     pub object_per_chunk: Vec<ObjectChunk>,
+    /// The share found over every chunk's object frames together (with `--chunks 2`, the
+    /// first-two-chunks row of docs/RESULTS.md); `None` without the benchmark's truth or object
+    /// frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_found_pooled: Option<f64>,
     /// `--from-truth`: the autoencoder's reconstruction first, then each τ₀ asked for.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub from_truth: Vec<FromTruth>,
@@ -419,6 +435,19 @@ pub fn score_videos(
             swapped,
         }
     });
+    let object_per_chunk: Vec<ObjectChunk> = if with_truth {
+        objects
+            .iter()
+            .map(|o| ObjectChunk {
+                frames: o.frames,
+                found: (o.frames > 0).then(|| o.found as f64 / o.frames as f64),
+                error_px: (o.found > 0).then(|| o.error / o.found as f64),
+                by_visible_area: o.by_area.finish(),
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     Ok(EmbodimentReport {
         dataset: String::new(),
         embodiment: setup.embodiment.to_string(),
@@ -433,19 +462,8 @@ pub fn score_videos(
         seed_minus_swap_db: seed_minus_swap.aggregate(),
         effector,
         from_truth: Vec::new(),
-        object_per_chunk: if with_truth {
-            objects
-                .iter()
-                .map(|o| ObjectChunk {
-                    frames: o.frames,
-                    found: (o.frames > 0).then(|| o.found as f64 / o.frames as f64),
-                    error_px: (o.found > 0).then(|| o.error / o.found as f64),
-                    by_visible_area: o.by_area.finish(),
-                })
-                .collect()
-        } else {
-            Vec::new()
-        },
+        object_found_pooled: pooled_found(&object_per_chunk),
+        object_per_chunk,
     })
 }
 
@@ -796,6 +814,14 @@ fn print_summary(r: &EmbodimentReport) {
             describe_visible(&o.by_visible_area)
         );
     }
+    if let Some(p) = r.object_found_pooled {
+        let frames: usize = r.object_per_chunk.iter().map(|o| o.frames).sum();
+        eprintln!(
+            "    chunks 0-{} together: object found {:.1}% of {frames} frames",
+            r.object_per_chunk.len() - 1,
+            100.0 * p
+        );
+    }
     for f in &r.from_truth {
         let what = if f.tau0 >= 1.0 {
             "the autoencoder alone (τ₀ 1)".to_string()
@@ -894,6 +920,28 @@ mod tests {
         assert_eq!(copy.delta_psnr_db.mean, 0.0);
         assert_eq!(copy.seed_minus_swap_db.mean, 0.0);
         assert!(copy.effector.is_none() && copy.object_per_chunk.is_empty());
+        assert_eq!(copy.object_found_pooled, None);
+    }
+
+    #[test]
+    fn the_pooled_object_share_weighs_each_chunk_by_its_frames() {
+        let chunk = |frames, found| ObjectChunk {
+            frames,
+            found,
+            error_px: None,
+            by_visible_area: Vec::new(),
+        };
+        // 9 of 10 frames found in the first chunk, 1 of 30 in the second: 10 of 40, not the
+        // mean of 90% and 3.3%.
+        let pooled = pooled_found(&[chunk(10, Some(0.9)), chunk(30, Some(1.0 / 30.0))]).unwrap();
+        assert!((pooled - 0.25).abs() < 1e-12, "{pooled}");
+        // A chunk without object frames adds nothing; none at all gives no share.
+        assert_eq!(
+            pooled_found(&[chunk(4, Some(0.5)), chunk(0, None)]),
+            Some(0.5)
+        );
+        assert_eq!(pooled_found(&[chunk(0, None)]), None);
+        assert_eq!(pooled_found(&[]), None);
     }
 
     #[test]
